@@ -140,6 +140,93 @@ def from_plant(via: str, bridge: dict[str, Any] | None, where: str = "plant.brid
         watchdog_s=_num(f"{where}.watchdog_s", b.get("watchdog_s", 0.2)), stamps=stamps)
 
 
+_SERIAL_KEYS = ("port", "baudrate")
+
+
+def _typed(at: str, v: Any, kind: str) -> list[str]:
+    """[] if ``v`` is a ``kind`` (str, positive, count, channel, ip_port), else its error."""
+    ok = {"str": isinstance(v, str),
+          "positive": not isinstance(v, bool) and isinstance(v, (int, float))
+          and math.isfinite(v) and v > 0,
+          "count": type(v) is int and v > 0,
+          "channel": isinstance(v, str) or type(v) is int,
+          "ip_port": type(v) is int and 0 < v < 65536}[kind]
+    what = {"str": "a string", "positive": "a finite number > 0",
+            "count": "an integer > 0", "channel": "a string or an integer (can0, 0, ...)",
+            "ip_port": "an integer 1..65535"}[kind]
+    return [] if ok else [f"{at}: expected {what}, got {v!r}"]
+
+
+def _did_you_mean(word: Any, choices: Any) -> str:
+    import difflib
+    close = difflib.get_close_matches(str(word), sorted(choices), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _unknown(keys: Any, allowed: Any, at: str) -> list[str]:
+    return [f"{at}.{k}: unknown key{_did_you_mean(k, allowed)}; allowed: "
+            f"{', '.join(sorted(allowed))}" for k in keys if k not in allowed]
+
+
+def _can_names(at: str, interface: Any, can_log: Any) -> list[str]:
+    """python-can's own names: its interfaces and the log formats it writes (by suffix)."""
+    errs: list[str] = []
+    if isinstance(interface, str):
+        from can.interfaces import VALID_INTERFACES
+        if interface not in VALID_INTERFACES:
+            errs.append(f"{at}.can.interface: python-can has no interface {interface!r}"
+                        f"{_did_you_mean(interface, VALID_INTERFACES)}; choose one of "
+                        f"{', '.join(sorted(VALID_INTERFACES))}")
+    if isinstance(can_log, str):
+        from can.io import logger
+        getattr(logger, "_update_writer_plugins", lambda: None)()  # plug-in formats
+        parts = [x.lower() for x in os.path.basename(can_log).split(".")[1:]]
+        if parts[-1:] == ["gz"]:
+            parts.pop()
+        if not parts or f".{parts[-1]}" not in logger.MESSAGE_WRITERS:
+            errs.append(f"{at}.can_log: python-can cannot write {can_log!r}; name a file ending "
+                        f"in {', '.join(sorted(logger.MESSAGE_WRITERS))} (optionally + .gz)")
+    return errs
+
+
+def plant_bridge_errors(bridge: Any, where: str = "plant.bridge") -> list[str]:
+    """Every problem of a trial's ``plant.bridge`` mapping, one ``key.path: what`` each (empty
+    when valid): the load-time check of ``mwomr-hil check`` / ``run``
+    (:mod:`mwomr_hil.experiment.config` adds each key's YAML line). Beyond what
+    :func:`from_plant` checks (it stops at the first problem): the types of ``profile``,
+    ``can_log``, ``serial.port`` and of the well-known ``can`` keys, that the driver profile
+    loads, that python-can has ``can.interface`` and writes ``can_log``'s format."""
+    if bridge is None:
+        return []
+    if not isinstance(bridge, dict):
+        return [f"{where}: expected a mapping, got {bridge!r}"]
+    errs = _unknown(bridge, _TOP, where)
+    kinds = {"profile": "str", "can_log": "str", "deadman_s": "positive", "watchdog_s": "positive"}
+    for k, kind in kinds.items():
+        errs += _typed(f"{where}.{k}", bridge[k], kind) if k in bridge else []
+    if "stamps" in bridge and bridge["stamps"] not in ("host", "mcu"):
+        errs.append(f"{where}.stamps: expected host or mcu, got {bridge['stamps']!r}")
+    if isinstance(bridge.get("profile"), str):
+        from .profiles import load_profile
+        try:
+            load_profile(bridge["profile"])
+        except ProfileError as exc:
+            errs.append(f"{where}.profile: {exc}")
+    sub: dict[str, dict[str, Any]] = {}
+    for k in ("can", "serial"):
+        v = bridge.get(k)
+        sub[k] = v if isinstance(v, dict) else {}
+        if v is not None and not isinstance(v, dict):
+            errs.append(f"{where}.{k}: expected a mapping, got {v!r}")
+    errs += _unknown(sub["serial"], _SERIAL_KEYS, f"{where}.serial")
+    for sec, k, kind in (("serial", "port", "str"), ("serial", "baudrate", "count"),
+                         ("can", "interface", "str"), ("can", "channel", "channel"),
+                         ("can", "bitrate", "count"), ("can", "port", "ip_port")):
+        if sub[sec].get(k) is not None:
+            errs += _typed(f"{where}.{sec}.{k}", sub[sec][k], kind)
+    return errs + _can_names(where, sub["can"].get("interface"), bridge.get("can_log"))
+
+
 def plant_settings(trials: dict[str, Any]) -> TransportSettings | None:
     """The bridge settings shared by a node's trials, or None if they run the twin directly.
 

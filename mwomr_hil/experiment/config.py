@@ -11,6 +11,10 @@ The tables :data:`CONTROLLER_PARAMS`, :data:`CONTROLLER_OPTIONS`, :data:`PARAM_S
 :data:`OPTION_SCHEMA`, :data:`TRAJECTORY_FIELDS` and :data:`DISTURBANCE_FIELDS` are the
 extension points: a new controller parameter, option, trajectory or disturbance is one entry.
 
+The free mappings ``plant.sensors``, ``estimator`` and ``plant.bridge`` are checked by their
+consumers' own validators (:func:`_check_subsections`), which return ``key.path: what``
+lines; the load puts each at the line of the key it names.
+
 After the structural checks, the controllers' own checker
 ``mwomr_hil.control.check_params(name, params)`` (when present) validates parameter values
 and returns warnings (e.g. the paper's p/q < a/b violation, spec section 6.1); those are kept
@@ -35,7 +39,8 @@ YAML shape (all keys but ``name``, ``trajectory`` and ``controllers`` optional):
     plant: {type: twin, via: direct, mismatch: {J_scale: 1.1, b_scale: [1, 1.1, 0.9, 1],
             Km_scale: 0.95}, disturbances: [{type: sinusoid, amplitude: 0.02,
             frequency_hz: 0.5}], u_max: 7, seed: 1, initial_omega: 0, sensors: {}, bridge: {}}
-    estimator: {}                     # free mapping, validated by the estimator
+    estimator: {}                     # type: a name in the estimator registry (default ekf),
+                                      # other keys checked by that estimator
     windows: [{name: steady, start_s: 20, end_s: null}]
     pass: {after_s: 20, maxe: {x: 0.03, y: 0.03, theta: 0.14}, rmse: {x: 0.01}}
     timeouts: {lockstep_s: 2.0, deadman_s: 0.1, startup_s: 20}
@@ -104,6 +109,7 @@ class _Ctx:
         self.source = source
         self.errors: list[tuple[int, int, str]] = []
         self.nodes: dict[str, Node] = {}  # dotted path -> value node (for later checks)
+        self.keys: dict[str, Node] = {}  # dotted path -> key node, inside free mappings
         self.constructor = yaml.constructor.SafeConstructor()
 
     def err(self, node: Node | None, path: str, msg: str) -> None:
@@ -112,6 +118,19 @@ class _Ctx:
 
     def err_at(self, path: str, msg: str) -> None:
         self.err(self.nodes.get(path), path, msg)
+
+    def report(self, errors: list[str]) -> None:
+        """A consumer's errors (``key.path: what``, e.g. the sensor models' or the bridge's
+        validator) at the line of the key they name (its key for an unknown key, else its
+        value), or of its nearest ancestor in the file; repeats are dropped."""
+        for e in dict.fromkeys(errors):
+            path, _, what = e.partition(": ")
+            node = self.keys.get(path) if what.startswith("unknown key") else None
+            near = path
+            while node is None and near:
+                node = self.nodes.get(near)
+                near = near[:near.rindex("[")] if near.endswith("]") else near.rpartition(".")[0]
+            self.err(node, path, what)
 
     def messages(self) -> list[str]:
         return [f"{self.source}:{ln}:{col}: {m}" for ln, col, m in sorted(self.errors,
@@ -295,9 +314,28 @@ class Seq(Schema):
         return [self.item.check(ctx, n, _join(path, i)) for i, n in enumerate(node.value)]
 
 
+def _register(ctx: _Ctx, node: Node, path: str, seen: set[int]) -> None:
+    """Record the key and value nodes inside a free mapping (so that its consumer's errors
+    get their lines) and report its duplicate keys; a node reached again through an alias
+    is not walked again."""
+    if id(node) in seen:
+        return
+    seen.add(id(node))
+    if isinstance(node, MappingNode):
+        for key, (knode, vnode) in _mapping_pairs(ctx, node, path).items():
+            sub = _join(path, key)
+            ctx.keys[sub], ctx.nodes[sub] = knode, vnode
+            _register(ctx, vnode, sub, seen)
+    elif isinstance(node, SequenceNode):
+        for i, item in enumerate(node.value):
+            ctx.nodes[_join(path, i)] = item
+            _register(ctx, item, _join(path, i), seen)
+
+
 @dataclass
 class AnyMap(Schema):
-    """A free-form mapping, validated by whoever consumes it (sensors, estimator, bridge)."""
+    """A free-form mapping, validated by whoever consumes it (sensors, estimator, bridge: see
+    :func:`_check_subsections`); the lines of its keys are recorded for their errors."""
 
     nullable: bool = True
 
@@ -309,6 +347,7 @@ class AnyMap(Schema):
         if not isinstance(node, MappingNode):
             ctx.err(node, path, f"expected a mapping, got {_what(node)}")
             return INVALID
+        _register(ctx, node, path, set())
         try:
             return dict(ctx.value(node))
         except yaml.YAMLError as exc:
@@ -558,32 +597,95 @@ _NAME = dict(pattern=r"[A-Za-z0-9][A-Za-z0-9_.+-]*",
              pattern_doc="start with a letter or digit; use letters, digits, _ . + -")
 
 
-def _check_sensors_and_estimator(ctx: _Ctx, plant: PlantSpec, estimator: dict[str, Any]) -> None:
-    """The sensor models' and the EKF's own checks (issue 4: ``mwomr_hil.plant.sensors``,
-    ``mwomr_hil.estimation``): every bad key or value, at the line of its nearest key."""
+def _no_options(kind: str) -> Any:
+    def check(cfg: dict[str, Any], default_map: Any) -> list[str]:
+        return [f"estimator.{k}: unknown key; the {kind} estimator takes no options (only "
+                f"'type')" for k in cfg if k != "type"]
+    return check
+
+
+def _ekf_errors(cfg: dict[str, Any], default_map: Any) -> list[str]:
+    from ..estimation.estimator import EstimatorConfig
+    from ..plant.sensors import SensorConfigError
     try:
-        from ..estimation.estimator import EstimatorConfig
-        from ..estimation.pluggable import estimator_type
-        from ..plant.sensors import SensorConfigError, SensorSuite
-    except ImportError:
-        return
-    errs: list[str] = []
-    try:
-        SensorSuite.from_config(plant.sensors, seed=plant.seed)
+        EstimatorConfig.from_config(cfg, default_map=default_map)
     except SensorConfigError as exc:
-        errs += exc.errors
-    if estimator_type(estimator) == "ekf":  # the default estimator
+        return exc.errors
+    return []
+
+
+#: load-time check of the options of each estimator in the registry
+#: (``mwomr_hil.nodes.placeholder.ESTIMATORS``): ``check(estimator_mapping, plant.sensors.map)
+#: -> ["estimator.key: what", ...]``. A registered estimator not listed here is built once
+#: with the mapping and its constructor's ValueError reported at ``estimator``.
+ESTIMATOR_CHECKS: dict[str, Any] = {"ekf": _ekf_errors, "passthrough": _no_options("passthrough")}
+
+
+def _estimator_errors(ctx: _Ctx, cfg: dict[str, Any], default_map: Any) -> list[str]:
+    """``estimator.type`` against the registry (at its line), then the chosen estimator's
+    options."""
+    try:
+        from ..estimation.pluggable import DEFAULT_ESTIMATOR
+        from ..nodes.placeholder import ESTIMATORS
+    except ImportError:  # pragma: no cover - a build without the estimators
+        return []
+    kind = cfg.get("type", DEFAULT_ESTIMATOR)
+    if "type" in cfg:
+        kind = Str(choices=tuple(sorted(ESTIMATORS))).check(ctx, ctx.nodes["estimator.type"],
+                                                            "estimator.type")
+    if kind is INVALID:
+        return []
+    if kind in ESTIMATOR_CHECKS:
+        return list(ESTIMATOR_CHECKS[kind](cfg, default_map))
+    try:
+        ESTIMATORS[kind](PAPER, cfg)
+    except (TypeError, ValueError) as exc:
+        return [f"estimator: {exc}"]
+    return []
+
+
+def _bridge_errors(via: Any, bridge: dict[str, Any]) -> list[str]:
+    """``plant.bridge`` by the bridge's own validator (``mwomr_hil.bridge.settings``): every
+    problem, then anything else :func:`from_plant` (what the run calls) rejects."""
+    try:
+        from ..bridge.settings import SettingsError, from_plant, plant_bridge_errors
+    except ImportError:  # pragma: no cover - a build without the bridge
+        return []
+    errs = plant_bridge_errors(bridge)
+    if not errs and via in ("can", "serial"):
         try:
-            EstimatorConfig.from_config(estimator,
-                                        default_map=dict(plant.sensors or {}).get("map"))
+            from_plant(via, bridge)
+        except SettingsError as exc:
+            errs.append(f"plant.bridge: {exc}")
+    return errs
+
+
+def _check_subsections(ctx: _Ctx, doc: Any) -> None:
+    """The free mappings, by their consumers' own validators: ``plant.sensors`` (the sensor
+    models, issue 4), ``estimator`` (the registry and the chosen estimator's options),
+    ``plant.bridge`` (the bridge settings, issue 5); every bad key or value at its line.
+    Mappings that already failed (not a mapping) are skipped."""
+    if not isinstance(doc, dict):
+        return
+    pl = doc.get("plant") if isinstance(doc.get("plant"), dict) else {}
+    sensors, bridge = pl.get("sensors", {}), pl.get("bridge", {})
+    est = doc.get("estimator", {})
+    seed = pl.get("seed", 0)
+    errs: list[str] = []
+    if isinstance(sensors, dict):
+        try:
+            from ..plant.sensors import SensorConfigError, SensorSuite
+            SensorSuite.from_config(sensors, seed=seed if isinstance(seed, int) else 0)
+        except ImportError:  # pragma: no cover - a build without the sensor models
+            pass
         except SensorConfigError as exc:
             errs += exc.errors
-    for e in errs:
-        path, _, what = e.partition(": ")
-        near = path
-        while near and near not in ctx.nodes:
-            near = near.rpartition(".")[0]
-        ctx.err(ctx.nodes.get(near), path, what)
+    if isinstance(est, dict):
+        errs += _estimator_errors(ctx, est, dict(sensors).get("map")
+                                  if isinstance(sensors, dict) else None)
+    if isinstance(bridge, dict):
+        errs += _bridge_errors(pl.get("via", "direct"), bridge)
+    ctx.report(errs)
 
 
 def _owners(table: dict[str, frozenset[str]], what: str) -> dict[str, str]:
@@ -708,6 +810,7 @@ def parse_experiment(text: str, source: str = "<string>") -> ExperimentSpec:
     ctx = _Ctx(source)
     doc = _top().check(ctx, node, "")
     _cross_checks(ctx, doc)
+    _check_subsections(ctx, doc)
     if ctx.errors:
         raise ConfigError(ctx.messages())
     raw = ctx.value(node)
@@ -819,7 +922,6 @@ def _build(ctx: _Ctx, doc: dict[str, Any], raw: dict[str, Any]) -> ExperimentSpe
         pass
     except ValueError as exc:
         ctx.err_at("plant.disturbances" if pl["disturbances"] else "plant", str(exc))
-    _check_sensors_and_estimator(ctx, plant, dict(doc.get("estimator") or {}))
     all_warnings: list[str] = []
     common = {k: doc[k] for k in ("control_rate_hz", "physics_rate_hz", "duration_s", "mode",
                                   "feedback", "estimator", "timeouts", "robot_id") if k in doc}

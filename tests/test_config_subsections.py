@@ -1,0 +1,292 @@
+"""The free sections of an experiment YAML -- ``estimator``, ``plant.bridge``,
+``plant.sensors`` -- are checked when the file is loaded (``mwomr-hil check`` / ``run``), by
+their consumers' own validators, and every problem names ``file:line:col: key.path`` of the
+key it is about (architecture.md section 7; the project rule "a bad YAML names file, key and
+line"). Before, an unknown estimator type, options of the passthrough estimator and anything
+under ``plant.bridge`` only failed once the trial ran, and errors inside the EKF's or the
+sensors' sections carried the line of the section, not of the key.
+
+Expected positions are computed from the YAML text itself (:func:`at`: the 1-based line and
+column where the offending key or value starts, as PyYAML's marks give them).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from mwomr_hil.bridge.settings import SettingsError, from_plant, plant_bridge_errors
+from mwomr_hil.experiment.config import ConfigError, parse_experiment
+
+REPO = Path(__file__).resolve().parents[1]
+
+HEAD = """\
+name: t
+trajectory: {type: lemniscate}
+controllers: [csmc]
+"""
+
+
+def errors_of(body: str) -> tuple[str, list[str]]:
+    text = HEAD + textwrap.dedent(body)
+    with pytest.raises(ConfigError) as ei:
+        parse_experiment(text, "x.yaml")
+    return text, ei.value.errors
+
+
+def at(text: str, needle: str, after: str = "") -> str:
+    """``x.yaml:LINE:COL`` of the first ``needle`` (after the first ``after``) in ``text``."""
+    start = text.index(after) if after else 0
+    i = text.index(needle, start)
+    line = text.count("\n", 0, i) + 1
+    col = i - (text.rfind("\n", 0, i) + 1) + 1
+    return f"x.yaml:{line}:{col}"
+
+
+def lines(errs: list[str]) -> list[int]:
+    return [int(e.split(":")[1]) for e in errs]
+
+
+# ------------------------------------------------------------------------------- estimator
+def test_unknown_estimator_type_names_the_registry() -> None:
+    text, errs = errors_of("""\
+        estimator:
+          type: kalman
+        """)
+    # choices: mwomr_hil.nodes.placeholder.ESTIMATORS, sorted
+    assert errs == [f"{at(text, 'kalman')}: estimator.type: unknown value 'kalman'; "
+                    f"choose one of ekf, passthrough"]
+    assert at(text, "kalman").startswith("x.yaml:5:")
+
+
+def test_misspelt_estimator_type_gets_a_suggestion() -> None:
+    text, errs = errors_of("estimator: {type: passthru}\n")
+    assert errs == [f"{at(text, 'passthru')}: estimator.type: unknown value 'passthru' "
+                    f"(did you mean 'passthrough'?); choose one of ekf, passthrough"]
+
+
+def test_passthrough_takes_no_options_each_at_its_line() -> None:
+    text, errs = errors_of("""\
+        feedback: estimate
+        estimator:
+          type: passthrough
+          gain: 2
+          history_s: 0.3
+        """)
+    what = "unknown key; the passthrough estimator takes no options (only 'type')"
+    assert errs == [f"{at(text, k)}: estimator.{k}: {what}" for k in ("gain", "history_s")]
+    assert lines(errs) == [7, 8]
+
+
+def test_ekf_option_typo_carries_the_line_of_the_key_not_of_the_section() -> None:
+    # EstimatorConfig.from_config validates (mwomr_hil.estimation.estimator); the load adds
+    # the line: of the key for an unknown key, of the value for a bad value
+    text, errs = errors_of("""\
+        estimator:
+          type: ekf
+          histroy_s: 0.3
+          lidar:
+            localizer: {max_iterations: 20,
+                        gate_mni: 0.03}
+          odom: {enabled: 3}
+        """)
+    assert errs == [
+        f"{at(text, 'histroy_s')}: estimator.histroy_s: unknown key (did you mean 'history_s'?)",
+        f"{at(text, 'gate_mni')}: estimator.lidar.localizer.gate_mni: unknown key (did you "
+        f"mean 'gate_min'?)",
+        f"{at(text, '3}', after='enabled')}: estimator.odom.enabled: expected true or false, "
+        f"got 3"]
+    # lines 6, 9 (a continuation line of a flow mapping two levels down), 10; before: all
+    # three at 5:3, where the estimator mapping starts
+    assert lines(errs) == [6, 9, 10]
+
+
+def test_estimator_not_in_the_check_table_is_built_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    # a registered estimator without an entry in ESTIMATOR_CHECKS: its constructor decides
+    from mwomr_hil.nodes import placeholder
+
+    class Picky:
+        def __init__(self, robot: object, config: dict) -> None:
+            if "gain" not in config:
+                raise ValueError("estimator picky needs 'gain'")
+
+    monkeypatch.setitem(placeholder.ESTIMATORS, "picky", Picky)
+    text, errs = errors_of("estimator: {type: picky}\n")
+    assert errs == ["x.yaml:4:12: estimator: estimator picky needs 'gain'"]
+    parse_experiment(HEAD + "estimator: {type: picky, gain: 1}\n", "x.yaml")
+
+
+# ------------------------------------------------------------------------------- plant.bridge
+def test_plant_bridge_unknown_keys_at_their_lines() -> None:
+    text, errs = errors_of("""\
+        plant:
+          type: twin
+          via: can
+          bridge:
+            deadman: 0.1
+            serial: {port: /tmp/mcu.pty, baud: 9600}
+        """)
+    allowed = "can, can_log, deadman_s, profile, serial, stamps, watchdog_s"
+    assert errs == [
+        f"{at(text, 'deadman')}: plant.bridge.deadman: unknown key (did you mean "
+        f"'deadman_s'?); allowed: {allowed}",
+        f"{at(text, 'baud')}: plant.bridge.serial.baud: unknown key (did you mean "
+        f"'baudrate'?); allowed: baudrate, port"]
+    assert lines(errs) == [8, 9]
+
+
+def test_plant_bridge_bad_values_at_their_lines() -> None:
+    text, errs = errors_of("""\
+        plant:
+          via: serial
+          bridge:
+            stamps: mc
+            deadman_s: -0.1
+            serial:
+              baudrate: 9.5
+            can: {interface: socketcann, port: 70000}
+            can_log: run.xyz
+            profile: paper_robott
+        """)
+    p = "plant.bridge"
+    expect = {
+        f"{at(text, 'mc', after='stamps')}: {p}.stamps: expected host or mcu, got 'mc'",
+        f"{at(text, '-0.1')}: {p}.deadman_s: expected a finite number > 0, got -0.1",
+        f"{at(text, '9.5')}: {p}.serial.baudrate: expected an integer > 0, got 9.5",
+        f"{at(text, '70000')}: {p}.can.port: expected an integer 1..65535, got 70000",
+    }
+    assert expect <= set(errs), errs
+    by_key = {e.split(": ")[1]: e for e in errs}
+    assert by_key[f"{p}.can.interface"].startswith(
+        f"{at(text, 'socketcann')}: {p}.can.interface: python-can has no interface "
+        f"'socketcann' (did you mean 'socketcan'?); choose one of ")
+    assert by_key[f"{p}.can_log"].startswith(
+        f"{at(text, 'run.xyz')}: {p}.can_log: python-can cannot write 'run.xyz'")
+    assert by_key[f"{p}.profile"].startswith(
+        f"{at(text, 'paper_robott')}: {p}.profile: driver profile 'paper_robott' not found")
+    assert "available: ['flipped_rollers', 'mirrored_motors', 'paper_robot']" in \
+        by_key[f"{p}.profile"]
+    assert len(errs) == 7, errs
+    assert at(text, "mc", after="stamps").startswith("x.yaml:7:")
+
+
+def test_plant_bridge_is_checked_with_via_direct_too() -> None:
+    # a typo is a typo even while the bridge is switched off
+    text, errs = errors_of("plant: {via: direct, bridge: {watchdog: 0.2}}\n")
+    assert errs == [f"{at(text, 'watchdog')}: plant.bridge.watchdog: unknown key (did you mean "
+                    f"'watchdog_s'?); allowed: can, can_log, deadman_s, profile, serial, "
+                    f"stamps, watchdog_s"]
+
+
+def test_full_bridge_section_loads_and_is_what_the_run_uses() -> None:
+    exp = parse_experiment(HEAD + textwrap.dedent("""\
+        plant:
+          via: can
+          bridge:
+            profile: mirrored_motors
+            deadman_s: 0.05
+            watchdog_s: 0.3
+            stamps: host
+            can: {interface: udp_multicast, channel: 239.74.163.2, port: 43113,
+                  bitrate: 500000, receive_own_messages: false}
+            serial: {port: /tmp/mcu.pty, baudrate: 115200}
+            can_log: run.asc.gz
+        """), "x.yaml")
+    s = from_plant(exp.trials[0].plant.via, exp.trials[0].plant.bridge)
+    assert (s.profile, s.deadman_s, s.watchdog_s, s.stamps) == ("mirrored_motors", 0.05, 0.3,
+                                                                "host")
+    assert s.can == {"interface": "udp_multicast", "channel": "239.74.163.2", "port": 43113,
+                     "bitrate": 500000, "receive_own_messages": False}
+    assert (s.serial_port, s.baudrate, s.can_log) == ("/tmp/mcu.pty", 115200, "run.asc.gz")
+
+
+@pytest.mark.parametrize("bridge", [
+    {"deadman": 1}, {"serial": {"baud": 1}}, {"can": 3}, {"serial": "a"}, {"stamps": "x"},
+    {"deadman_s": 0}, {"watchdog_s": float("nan")}, {"serial": {"baudrate": "fast"}},
+    {"deadman_s": True},
+])
+def test_what_from_plant_rejects_the_load_time_check_rejects(bridge: dict) -> None:
+    # from_plant is what the run calls; the load-time check must never let through what it
+    # rejects (config.py also calls from_plant after a clean check, as a backstop)
+    with pytest.raises(SettingsError):
+        from_plant("can", bridge)
+    assert plant_bridge_errors(bridge)
+
+
+# ------------------------------------------------------------------------------- plant.sensors
+def test_sensor_errors_at_the_line_of_the_key() -> None:
+    text, errs = errors_of("""\
+        plant:
+          sensors:
+            lidar:
+              beam: 30
+            encoders: {counts_per_rev: -3}
+            map: {walls: {type: rectangl}}
+        """)
+    assert f"{at(text, 'beam')}: plant.sensors.lidar.beam: unknown key (did you mean " \
+           f"'beams'?)" in errs
+    assert f"{at(text, '-3')}: plant.sensors.encoders.counts_per_rev: must be >= 1" in errs
+    # before: all three at 6:5, where the plant.sensors mapping starts
+    assert lines(errs) == [7, 8, 9]
+    # the EKF (the default estimator) reads the same map: its error is reported once (it
+    # was reported twice before)
+    wall = [e for e in errs if "plant.sensors.map.walls.type" in e]
+    assert wall == [f"{at(text, 'rectangl')}: plant.sensors.map.walls.type: 'rectangl' is not "
+                    f"one of rectangle, polygon"], errs
+    assert len(errs) == 3, errs
+
+
+def test_duplicate_key_and_recursive_alias_inside_a_free_section() -> None:
+    text, errs = errors_of("""\
+        plant:
+          sensors:
+            imu: {rate_hz: 100, rate_hz: 200}
+        estimator: &e
+          type: ekf
+          lidar: [*e]
+        """)
+    assert f"{at(text, 'rate_hz', after='100')}: plant.sensors.imu.rate_hz: duplicate key " \
+           f"(first given at line 6)" in errs
+    assert any(e.startswith(f"{at(text, '&e')}: estimator: cannot read mapping") for e in errs)
+    assert len(errs) == 2, errs
+
+
+# ------------------------------------------------------------------------------- all at once
+def test_every_section_and_the_schema_errors_come_together_in_line_order() -> None:
+    text, errs = errors_of("""\
+        duration_s: -1
+        plant:
+          bridge: {stamp: mcu}
+          sensors: {imu: {rate: 100}}
+        estimator: {type: kalman}
+        """)
+    assert [e.split(": ")[1] for e in errs] == ["duration_s", "plant.bridge.stamp",
+                                                "plant.sensors.imu.rate", "estimator.type"]
+    assert [e.split(": ")[0] for e in errs] == [at(text, "-1"), at(text, "stamp"),
+                                                at(text, "rate"), at(text, "kalman")]
+
+
+def test_check_command_exits_2_with_the_lines(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    text = HEAD + textwrap.dedent("""\
+        plant:
+          via: can
+          bridge:
+            deadman: 0.1
+        estimator:
+          type: passthrough
+          gain: 2
+        """)
+    bad.write_text(text)
+    p = subprocess.run([sys.executable, "-m", "mwomr_hil.cli", "check", str(bad)], cwd=REPO,
+                       capture_output=True, text=True, timeout=300)  # guards a hang only
+    assert p.returncode == 2, (p.stdout, p.stderr)
+    assert f"{bad}:7:5: plant.bridge.deadman: unknown key (did you mean 'deadman_s'?)" \
+        in p.stderr
+    assert f"{bad}:10:3: estimator.gain: unknown key; the passthrough estimator takes no " \
+           f"options" in p.stderr
+    assert f"{bad}: INVALID (2 problems)" in p.stderr and "Traceback" not in p.stderr
