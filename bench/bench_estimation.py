@@ -162,11 +162,7 @@ def distributed_step_us(kind: str, duration: float, tmp: str) -> float:
     path.write_text(DIST_YAML.format(kind=kind, duration=duration, feedback=fb, estimator=est,
                                      pid=os.getpid()))
     exp = load_experiment(path)
-    for attempt in range(3):  # a free port can be taken by another process before a node binds
-        (res,), (mcap,) = run_experiment_distributed(exp, Path(tmp) / f"{kind}{attempt}",
-                                                     progress_bar=False)
-        if res.faulted is None or "did not come up" not in res.faulted:
-            break
+    (res,), (mcap,) = run_experiment_distributed(exp, Path(tmp) / kind, progress_bar=False)
     assert res.faulted is None, res.faulted
     msgs = _scan(Path(mcap))[0]
     clock = [lt for k, v in msgs.items() if k.endswith("/clock") for lt, _ in v]

@@ -12,7 +12,7 @@ baselines measured in the same run (prints; no asserts).
   the hops of one lockstep step (twin -> estimator -> controller -> twin), each hop carrying
   the size of the message that hop waits for in the trial just run (the estimator's last
   input, the estimate, the command; sizes from its MCAP); the same transport as the nodes
-  (peer mode on a loopback full mesh, callbacks in Zenoh's network thread with a kept thread
+  (peer mode on a full mesh of Unix sockets, as the manager's, callbacks in Zenoh's network thread with a kept thread
   state, ``mwomr_hil.nodes.runtime.pin_thread_state``), A starting the next round from its
   callback as the twin does. Per round [us].
 * **same-traffic ring**: the same four processes as the lockstep run (twin, estimator,
@@ -56,7 +56,7 @@ from mwomr_hil.experiment.runner import run_trial_inprocess  # noqa: E402
 from mwomr_hil.experiment.spec import TrialSpec  # noqa: E402
 from mwomr_hil.msgs import keys  # noqa: E402
 from mwomr_hil.nodes.estimator import INPUTS, EstimatorNode  # noqa: E402
-from mwomr_hil.nodes.runtime import free_tcp_port  # noqa: E402
+from mwomr_hil.nodes.runtime import loopback_mesh, unix_socket_dir  # noqa: E402
 
 #: the estimator inputs after which it publishes the step's estimate (nodes.placeholder's
 #: pass-through: pose and wheel speeds; the EKF plug-in: encoders and IMU); others: the clock
@@ -70,13 +70,11 @@ _COMMON = textwrap.dedent("""
     import json, sys, threading, time, zenoh
     from mwomr_hil.nodes.runtime import pin_thread_state
 
-    def session(me, names, ports):
+    def session(me, mesh):  # mesh: {name: [listen, connect]} (nodes.runtime.loopback_mesh)
         c = zenoh.Config()
         c.insert_json5("mode", '"peer"')
-        i = names.index(me)
-        c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{ports[i]}"]))
-        c.insert_json5("connect/endpoints",
-                       json.dumps([f"tcp/127.0.0.1:{p}" for p in ports[:i]]))
+        c.insert_json5("listen/endpoints", json.dumps(mesh[me][0]))
+        c.insert_json5("connect/endpoints", json.dumps(mesh[me][1]))
         c.insert_json5("scouting/multicast/enabled", "false")
         return zenoh.open(c)
 
@@ -139,12 +137,11 @@ _COMMON = textwrap.dedent("""
 """)
 
 RING = _COMMON + textwrap.dedent("""
-    role, ports, rounds = sys.argv[1], [int(p) for p in sys.argv[2].split(",")], int(sys.argv[3])
+    role, mesh, rounds = sys.argv[1], json.loads(sys.argv[2]), int(sys.argv[3])
     period, sizes = float(sys.argv[4]), json.loads(sys.argv[5])  # [s]; bytes A->B, B->C, C->A
-    names = ["b", "c", "a"]  # a (the driver) starts last
     nxt = {"a": "b", "b": "c", "c": "a"}[role]
     pay = b"x" * sizes[{"a": 0, "b": 1, "c": 2}[role]]
-    with session(role, names, ports) as s:
+    with session(role, mesh) as s:
         pub = s.declare_publisher(f"ring/{nxt}", congestion_control=zenoh.CongestionControl.BLOCK)
         tok = s.liveliness().declare_token(f"ring/alive/{role}")
         if role != "a":
@@ -158,11 +155,10 @@ RING = _COMMON + textwrap.dedent("""
 """)
 
 TRAFFIC = _COMMON + textwrap.dedent("""
-    role, ports, rounds = sys.argv[1], [int(p) for p in sys.argv[2].split(",")], int(sys.argv[3])
+    role, mesh, rounds = sys.argv[1], json.loads(sys.argv[2]), int(sys.argv[3])
     spec, period = json.loads(sys.argv[4]), float(sys.argv[5])  # period [s], 0: back to back
-    names = ["rec", "est", "ctrl", "twin"]  # the twin (the driver) starts last
     P = "traffic/"
-    with session(role, names, ports) as s:
+    with session(role, mesh) as s:
         pubs = {}
         def pub(k):
             pubs[k] = s.declare_publisher(P + k, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -231,33 +227,36 @@ TRAFFIC = _COMMON + textwrap.dedent("""
 
 def _run_group(script: str, roles: list[str], driver: str, args: list[str]
                ) -> tuple[list[float], dict[str, float]]:
-    """Start the roles (the driver last), return its round times [s] and each process's CPU
-    time [s] (user + system, all threads)."""
-    ports = ",".join(str(free_tcp_port()) for _ in roles)
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    procs = {r: subprocess.Popen([sys.executable, "-c", script, r, ports, *args],
-                                 stdout=subprocess.DEVNULL, env=env)
-             for r in roles if r != driver}
-    drv = subprocess.Popen([sys.executable, "-c", script, driver, ports, *args],
-                           stdout=subprocess.PIPE, text=True, env=env)
-    procs[driver] = drv
-    cpu: dict[str, float] = {}
-    codes: dict[str, int] = {}
-    try:
-        assert drv.stdout is not None
-        out = drv.stdout.read()  # until the driver exits
-    finally:
-        end = time.monotonic() + 20  # the relays stop when the driver's token goes away
-        for r, p in procs.items():
-            while True:
-                pid, status, ru = os.wait4(p.pid, os.WNOHANG)
-                if pid:
-                    break
-                if time.monotonic() > end:
-                    p.kill()
-                time.sleep(0.05)
-            p.returncode = codes[r] = os.waitstatus_to_exitcode(status)
-            cpu[r] = ru.ru_utime + ru.ru_stime
+    """Start the roles (the driver last; a full mesh of Unix sockets, each role connecting to
+    the ones before it), return its round times [s] and each process's CPU time [s] (user +
+    system, all threads)."""
+    with unix_socket_dir() as sockets:
+        mesh = json.dumps({r: [list(o.listen), list(o.connect)]
+                           for r, o in loopback_mesh(roles, socket_dir=sockets).items()})
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        procs = {r: subprocess.Popen([sys.executable, "-c", script, r, mesh, *args],
+                                     stdout=subprocess.DEVNULL, env=env)
+                 for r in roles if r != driver}
+        drv = subprocess.Popen([sys.executable, "-c", script, driver, mesh, *args],
+                               stdout=subprocess.PIPE, text=True, env=env)
+        procs[driver] = drv
+        cpu: dict[str, float] = {}
+        codes: dict[str, int] = {}
+        try:
+            assert drv.stdout is not None
+            out = drv.stdout.read()  # until the driver exits
+        finally:
+            end = time.monotonic() + 20  # the relays stop when the driver's token goes away
+            for r, p in procs.items():
+                while True:
+                    pid, status, ru = os.wait4(p.pid, os.WNOHANG)
+                    if pid:
+                        break
+                    if time.monotonic() > end:
+                        p.kill()
+                    time.sleep(0.05)
+                p.returncode = codes[r] = os.waitstatus_to_exitcode(status)
+                cpu[r] = ru.ru_utime + ru.ru_stime
     if codes[driver] != 0:
         raise SystemExit(f"{driver} of the baseline failed (exit {codes[driver]})")
     return json.loads(out), cpu

@@ -5,9 +5,13 @@ reason, and no process is left behind (also on Ctrl-C or a killed manager)."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import os
+import shutil
 import signal
+import stat
 import subprocess
 import sys
 import threading
@@ -19,10 +23,11 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from mwomr_hil.experiment import manager
 from mwomr_hil.experiment.cli_run import select_trials
 from mwomr_hil.experiment.config import load_experiment
-from mwomr_hil.experiment.manager import (NODE_NAMES, ManagerNode, run_experiment_distributed,
-                                          run_trial_distributed)
+from mwomr_hil.experiment.manager import (NODE_NAMES, ManagerNode, managed_nodes,
+                                          run_experiment_distributed, run_trial_distributed)
 from mwomr_hil.experiment.metrics import compute_metrics
 from mwomr_hil.experiment.recorder import read_trial
 from mwomr_hil.experiment.runner import run_trial_inprocess
@@ -139,8 +144,18 @@ def test_lemniscate_lockstep_over_zenoh_equals_inprocess(tmp_path: Path) -> None
     assert [t["metrics"] for t in a["trials"]] == [t["metrics"] for t in b["trials"]]
 
 
-def test_feedback_truth_and_estimate_both_exact(tmp_path: Path) -> None:
+def test_feedback_truth_and_estimate_both_exact(tmp_path: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
     robot = robot_id()
+    made: list[str] = []  # the managed mesh's socket directories
+    real = manager.unix_socket_dir
+
+    @contextlib.contextmanager
+    def spy() -> Any:
+        with real() as d:
+            made.append(d)
+            yield d
+    monkeypatch.setattr(manager, "unix_socket_dir", spy)
     for fb in ("truth", "estimate"):
         cfg = write_experiment(tmp_path / f"{fb}.yaml", robot=robot, feedback=fb,
                                controllers="[bfanftsmc]", duration=1.5)
@@ -150,6 +165,27 @@ def test_feedback_truth_and_estimate_both_exact(tmp_path: Path) -> None:
         assert res.faulted is None
         for name in SERIES:
             np.testing.assert_array_equal(getattr(res, name), getattr(ref, name), err_msg=name)
+    assert len(made) == 2 and not any(os.path.exists(d) for d in made)  # one per run, removed
+
+
+def test_managed_mesh_on_unix_sockets_removed_at_the_end(tmp_path: Path) -> None:
+    # each managed process listens on its own Unix socket (no TCP port that another process
+    # could take between choosing and binding it), in one private directory that goes with
+    # the nodes
+    robot = robot_id()
+    exp = load_experiment(write_experiment(tmp_path / "exp.yaml", robot=robot))
+    names = ("manager", *NODE_NAMES)
+    with managed_nodes(exp, robot, tmp_path / "nodes") as (procs, zmgr):
+        sockets = os.path.dirname(zmgr.listen[0].partition("/")[2])
+        assert stat.S_IMODE(os.stat(sockets).st_mode) == 0o700
+        for i, name in enumerate(names):
+            o = procs.mesh[name]
+            assert o.listen == (f"unixsock-stream/{sockets}/{name}.sock",)
+            assert o.connect == tuple(f"unixsock-stream/{sockets}/{n}.sock" for n in names[:i])
+        with zmgr.open() as s, ManagerNode(s, robot) as mgr:
+            assert mgr.wait_alive(NODE_NAMES, 30) == [], [procs.tail(n) for n in NODE_NAMES]
+            assert all(stat.S_ISSOCK(os.stat(f"{sockets}/{n}.sock").st_mode) for n in names)
+    assert not os.path.exists(sockets)
 
 
 class SilentController(ControllerNode):
@@ -216,6 +252,11 @@ def test_interrupted_run_leaves_no_process_behind(tmp_path: Path, procs: Procs,
         return (len(kids) == 3 and (out / "csmc.mcap").exists()) or run.poll() is not None
     wait_until(started, 60, "the run to start its three nodes and its recording")
     assert run.poll() is None, log_of(run)
+    # the nodes' mesh: Unix sockets in one directory, removed when the run ends (Ctrl-C)
+    args = {a for k in kids for a in Path(f"/proc/{k}/cmdline").read_bytes().split(b"\0")}
+    sockets = {os.path.dirname(a.decode().partition("/")[2]) for a in args
+               if a.startswith(b"unixsock-stream/")}
+    assert len(sockets) == 1 and os.path.isdir(next(iter(sockets))), args
     wait_until(lambda: (out / "csmc.mcap").stat().st_size > 10_000, 60, "steps to be recorded")
     if how == "sigint":
         run.send_signal(signal.SIGINT)  # Ctrl-C
@@ -224,11 +265,14 @@ def test_interrupted_run_leaves_no_process_behind(tmp_path: Path, procs: Procs,
         assert "interrupted" in report["trials"][0]["faulted"]
         meta, res = read_trial(out / "csmc.mcap")
         assert meta["complete"] and res.faulted and "interrupted" in res.faulted
+        assert not os.path.exists(next(iter(sockets)))
     else:
         run.send_signal(signal.SIGKILL)  # the manager dies without cleaning up
         run.wait(timeout=10)
     # the nodes stop by themselves when their manager is gone (--parent-pid)
     wait_until(lambda: not any(pid_alive(p) for p in kids), 30, f"nodes {kids} to exit")
+    if how == "sigkill":  # what a killed manager cannot remove (its own socket)
+        shutil.rmtree(next(iter(sockets)), ignore_errors=True)
 
 
 @pytest.mark.slow

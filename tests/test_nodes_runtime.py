@@ -5,7 +5,9 @@ twice; node processes run as real subprocesses on real sessions."""
 from __future__ import annotations
 
 import argparse
+import os
 import signal
+import stat
 import subprocess
 import sys
 import threading
@@ -18,7 +20,9 @@ import zenoh
 from mwomr_hil.msgs import keys
 from mwomr_hil.msgs.codec import decode, encode, ns_to_time
 from mwomr_hil.msgs.types import Log, NodeStatus, TrialControl, WheelCommand
-from mwomr_hil.nodes.runtime import Node, NodeError, ZenohOptions, add_zenoh_arguments
+from mwomr_hil.nodes.runtime import (UNIX_PATH_MAX, Node, NodeError, ZenohOptions,
+                                     add_zenoh_arguments, free_tcp_port, loopback_mesh,
+                                     unix_endpoint, unix_socket_dir)
 from mwomr_hil.nodes.trials import load_trials, trial_digest
 
 from nodes_support import (Procs, endpoint, isolated, log_of, node_cmd, robot_id, wait_until,
@@ -97,6 +101,36 @@ def test_zenoh_options_args_round_trip_and_clear_errors(tmp_path: Path) -> None:
         ZenohOptions(connect=("127.0.0.1:7447",))
     with pytest.raises(NodeError, match="no such file"):
         ZenohOptions(config_file=str(tmp_path / "missing.json5"))
+
+
+def test_unix_socket_endpoints_and_their_directory() -> None:
+    with unix_socket_dir() as d:
+        assert os.path.isdir(d) and stat.S_IMODE(os.stat(d).st_mode) == 0o700
+        mesh = loopback_mesh(["a", "b", "c"], socket_dir=d)
+        assert mesh["c"] == ZenohOptions(mode="peer", listen=(f"unixsock-stream/{d}/c.sock",),
+                                         connect=(f"unixsock-stream/{d}/a.sock",
+                                                  f"unixsock-stream/{d}/b.sock"),
+                                         multicast_scouting=False)
+        # the options a node gets on its command line, and the session configuration
+        p = argparse.ArgumentParser()
+        add_zenoh_arguments(p)
+        assert ZenohOptions.from_args(p.parse_args(mesh["c"].to_args())) == mesh["c"]
+        assert f"{d}/c.sock" in str(mesh["c"].to_config())
+        (Path(d) / "left-over.sock").touch()  # what a killed process leaves
+    assert not os.path.exists(d)
+    # sun_path holds 107 bytes and the NUL (zenoh refuses 108: "shorter than SUN_LEN")
+    long_dir = "/" + "d" * (UNIX_PATH_MAX - len("//x.sock"))
+    assert len(unix_endpoint(long_dir, "x").partition("/")[2]) == UNIX_PATH_MAX
+    with pytest.raises(NodeError, match="longer than the 107 a socket address holds"):
+        unix_endpoint(long_dir, "xy")
+
+
+def test_free_tcp_port_is_below_the_kernels_ephemeral_range() -> None:
+    # ports the kernel hands out (bind(0), outgoing connections) cannot take it meanwhile
+    lo = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    ports = {free_tcp_port() for _ in range(20)}
+    assert all(max(1024, lo - 12000) <= p < lo for p in ports), (lo, ports)
+    assert len(ports) > 1  # random, not one port for everyone
 
 
 class _Echo(Node):

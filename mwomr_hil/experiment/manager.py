@@ -5,9 +5,10 @@ sections 1, 4 and 8).
 Per robot id of the experiment:
 
 1. ``nodes: managed`` (default): start ``mwomr-hil node {twin,estimator,controller}`` as child
-   processes on a loopback full mesh (each listens on a free port, connects to the earlier
-   ones, multicast scouting off; with a TLS identity the mesh is mutual TLS and each child
-   gets its own role's certificate from the same directory). ``nodes: external``: the nodes
+   processes on a loopback full mesh (each listens on its own Unix socket in a private
+   directory removed at the end, connects to the earlier ones, multicast scouting off; with a
+   TLS identity the mesh is mutual TLS on free TCP ports and each child gets its own role's
+   certificate from the same directory). ``nodes: external``: the nodes
    were started elsewhere (with the same YAML, possibly on other hosts); only wait for them.
 2. Wait for their liveliness tokens (``timeouts.startup_s``; the error names who is missing).
    External nodes must also answer the query on ``sync/<node>`` with the message-set version
@@ -46,7 +47,8 @@ import msgspec
 from ..msgs import keys
 from ..msgs.codec import ns_to_time
 from ..msgs.types import VERSION, NodeStatus, TrialControl
-from ..nodes.runtime import Node, NodeError, ZenohOptions, loopback_mesh, now_ns
+from ..nodes.runtime import (Node, NodeError, ZenohOptions, loopback_mesh, now_ns,
+                             unix_socket_dir)
 from ..nodes.trials import actuator_limit, timeout, trial_digest, trial_json, trial_to_dict
 from .result import TrialResult
 from .spec import ExperimentSpec, TrialSpec
@@ -561,8 +563,9 @@ def _run_group(exp: ExperimentSpec, trials: list[TrialSpec], robot: str, idxs: l
     startup = max(timeout(trials[i], "startup_s") for i in idxs)
     with contextlib.ExitStack() as stack:
         procs: NodeProcesses | None = None
-        if mode == "managed":
-            mesh = loopback_mesh(["manager", *NODE_NAMES])
+        if mode == "managed":  # Unix sockets: no port to race for (TLS: TCP ports)
+            sockets = None if user.secured else stack.enter_context(unix_socket_dir())
+            mesh = loopback_mesh(["manager", *NODE_NAMES], socket_dir=sockets)
             if user.secured:
                 mesh = _secure_mesh(mesh, user)
             tfile = out / "logs" / f"{_safe(robot)}-trials.json"
@@ -669,14 +672,15 @@ def _secure_mesh(mesh: dict[str, ZenohOptions], user: ZenohOptions
 def managed_nodes(exp: ExperimentSpec, robot: str, work_dir: Path) -> Iterator[
         tuple[NodeProcesses, ZenohOptions]]:
     """Start the node processes for ``robot`` (tests, benches); yields them and the Zenoh
-    options to join their mesh."""
-    mesh = loopback_mesh(["manager", *NODE_NAMES])
+    options to join their mesh (Unix sockets in a directory removed at the end)."""
     tfile = work_dir / f"{_safe(robot)}-trials.json"
     work_dir.mkdir(parents=True, exist_ok=True)
     tfile.write_text(json.dumps([trial_to_dict(t) for t in exp.trials if t.robot_id == robot],
                                 default=repr))
-    with NodeProcesses(robot, tfile, mesh, work_dir) as procs:
-        yield procs, mesh["manager"]
+    with unix_socket_dir() as sockets:
+        mesh = loopback_mesh(["manager", *NODE_NAMES], socket_dir=sockets)
+        with NodeProcesses(robot, tfile, mesh, work_dir) as procs:
+            yield procs, mesh["manager"]
 
 
 __all__ = ["ManagerError", "ManagerNode", "NodeProcesses", "ProgressBar", "check_versions",

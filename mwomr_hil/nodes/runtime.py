@@ -636,18 +636,92 @@ def configure_logging(verbose: bool = False) -> None:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
+def _ephemeral_ports() -> tuple[int, int] | None:
+    """The kernel's range for ``bind(port 0)`` and outgoing connections (Linux), or None."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as fh:
+            lo, hi = (int(x) for x in fh.read().split())
+    except (OSError, ValueError):
+        return None
+    return lo, hi
+
+
 def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that was free a moment ago (for loopback endpoints in tests and the manager)."""
+    """A TCP port that was free a moment ago, for a process that binds it later (tests, the
+    manager's mesh under TLS, benches).
+
+    Picked at random *below* the kernel's ephemeral range (Linux: the 12000 ports under
+    ``ip_local_port_range``), so that what the kernel hands out meanwhile (other processes'
+    ``bind(0)``, Zenoh's default ``tcp/[::]:0`` listeners, every outgoing connection's source
+    port) cannot take it. Measured with 8 processes picking a port, then binding it 0.1 s
+    later while opening listeners and connections (~100/s each): 26 and 31 of 800 binds
+    failed (two runs) with a port from ``bind(0)``, 0 and 0 with this. Only another explicit
+    picker can still take it: for processes on one host, :func:`unix_socket_dir` endpoints
+    avoid ports altogether.
+    Elsewhere (no such range, or nothing below it): a port from ``bind(0)``."""
+    import secrets
     import socket
+    rng = _ephemeral_ports()
+    if rng is not None and rng[0] - 1024 >= 1000:
+        lo = max(1024, rng[0] - 12000)
+        for _ in range(64):
+            port = lo + secrets.randbelow(rng[0] - lo)  # not `random`: forks share its state
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                try:
+                    s.bind((host, port))
+                except OSError:  # in use (or in TIME_WAIT): another one
+                    continue
+                return port
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
 
 
-def loopback_mesh(names: Sequence[str], host: str = "127.0.0.1") -> dict[str, ZenohOptions]:
-    """Per-process Zenoh options for processes on one host: each listens on its own free
-    loopback port and connects to every earlier one (a full mesh, no multicast scouting)."""
-    eps = {n: f"tcp/{host}:{free_tcp_port(host)}" for n in names}
+#: [bytes] the longest Unix socket path (``sun_path`` holds 108 bytes with the NUL; measured
+#: with eclipse-zenoh 1.10.2: 107 opens, 108 is refused "path must be shorter than SUN_LEN")
+UNIX_PATH_MAX = 107
+
+
+@contextlib.contextmanager
+def unix_socket_dir(prefix: str = "mwomr-zenoh-") -> Iterator[str]:
+    """A new private directory (mode 0700) for Unix-socket endpoints, removed on exit with
+    whatever is left in it (a killed process leaves its socket and Zenoh's ``.lock`` file).
+
+    In the system's temporary directory, or ``/tmp`` when that path is too long for a socket
+    path (:data:`UNIX_PATH_MAX`)."""
+    import shutil
+    import tempfile
+    d = tempfile.mkdtemp(prefix=prefix)
+    if len(os.fsencode(d)) > UNIX_PATH_MAX - 32 and os.path.isdir("/tmp"):
+        os.rmdir(d)
+        d = tempfile.mkdtemp(prefix=prefix, dir="/tmp")
+    try:
+        yield d
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def unix_endpoint(directory: str, name: str) -> str:
+    """``unixsock-stream/<directory>/<name>.sock``: a loopback endpoint unique by construction
+    (no port another process could take first)."""
+    path = os.path.join(directory, f"{name}.sock")
+    if len(os.fsencode(path)) > UNIX_PATH_MAX:
+        raise NodeError(f"Unix socket path {path!r} is {len(os.fsencode(path))} bytes, longer "
+                        f"than the {UNIX_PATH_MAX} a socket address holds: use a shorter "
+                        "directory (TMPDIR) or name")
+    return f"unixsock-stream/{path}"
+
+
+def loopback_mesh(names: Sequence[str], host: str = "127.0.0.1", *,
+                  socket_dir: str | None = None) -> dict[str, ZenohOptions]:
+    """Per-process Zenoh options for processes on one host: each listens on its own endpoint
+    and connects to every earlier one (a full mesh, no multicast scouting).
+
+    ``socket_dir`` (from :func:`unix_socket_dir`): Unix-socket endpoints in it, one per name,
+    unique by construction. Without it: TCP on ``host``, on ports free a moment ago
+    (:func:`free_tcp_port`: another process may take one first; TLS needs TCP)."""
+    eps = {n: unix_endpoint(socket_dir, n) if socket_dir is not None
+           else f"tcp/{host}:{free_tcp_port(host)}" for n in names}
     out: dict[str, ZenohOptions] = {}
     seen: list[str] = []
     for n in names:
