@@ -288,18 +288,46 @@ class McuEmulatorNode(TrialNode):
 
 
 # ------------------------------------------------------------------------------- process
+def _loopback(ep: str) -> str:
+    """An endpoint this host listens on, as a local process dials it."""
+    return ep.replace("/0.0.0.0:", "/127.0.0.1:", 1).replace("/[::]:", "/[::1]:", 1)
+
+
+def _port(ep: str) -> str:
+    return ep.split("?", 1)[0].split("#", 1)[0].rpartition(":")[2]
+
+
+def bridge_zenoh_options(zopts: ZenohOptions) -> ZenohOptions:
+    """The Zenoh options of the bridge process a plant node starts (docs/bridge.md, "Behind
+    the bridge on a secured network").
+
+    A peer, multicast scouting off, that dials every endpoint this process listens on (a
+    wildcard address as loopback; OS-chosen ports left out) or connects to, whether given on
+    the command line or in the ``--zenoh-config`` file, and listens on an OS-chosen port
+    (Zenoh's peer default; ``tls/`` under TLS), never on this process's own. It has this
+    process's security: the same ``--zenoh-config`` file, TLS identity, ``--no-mtls`` and
+    ``--acl``. The identity is the twin's: the access-control policy gives ``twin`` every key
+    the bridge puts (sensors/**, cmd/applied, clock; status, log and sync are open), so the
+    plant's host needs no ``bridge`` certificate (that one stays with the robot's bridge).
+    """
+    from ..security.zenoh_config import config_endpoints
+    _, listen, connect, tls_on = config_endpoints(zopts.to_config())
+    dial = [_loopback(ep) for ep in listen if _port(ep) != "0"] + connect
+    return ZenohOptions(mode="peer", connect=tuple(dict.fromkeys(dial)),
+                        listen=(f"{'tls' if tls_on or zopts.secured else 'tcp'}/[::]:0",),
+                        config_file=zopts.config_file, multicast_scouting=False,
+                        tls_dir=zopts.tls_dir, tls_name=zopts.tls_name, mtls=zopts.mtls,
+                        acl=zopts.acl)
+
+
 def _bridge_command(settings: TransportSettings, zopts: ZenohOptions, robot: str,
                     trials_args: list[str]) -> list[str]:
     """The bridge process a plant node starts: same bus, stamps on the MCU (= trial) clock,
     the same trials (it publishes each step's ``clock``), joined to this process's Zenoh
-    endpoints."""
-    cmd = [sys.executable, "-m", "mwomr_hil.cli", "node", "bridge",
-           *replace(settings, stamps="mcu").to_args(), *trials_args, "--robot", robot,
-           "--parent-pid", str(os.getpid()), "--mode", "peer", "--no-multicast-scouting"]
-    eps = [ep.replace("0.0.0.0", "127.0.0.1") for ep in (*zopts.listen, *zopts.connect)]
-    for ep in eps:
-        cmd += ["--connect", ep]
-    return cmd
+    endpoints with its security options (:func:`bridge_zenoh_options`)."""
+    return [sys.executable, "-m", "mwomr_hil.cli", "node", "bridge",
+            *replace(settings, stamps="mcu").to_args(), *trials_args, "--robot", robot,
+            "--parent-pid", str(os.getpid()), *bridge_zenoh_options(zopts).to_args()]
 
 
 def run(settings: TransportSettings, zopts: ZenohOptions, robot: str, *,

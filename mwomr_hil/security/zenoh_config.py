@@ -43,6 +43,7 @@ __all__ = [
     "MODES",
     "build_config",
     "build_config_dict",
+    "config_endpoints",
     "config_overrides",
     "add_security_arguments",
     "security_from_args",
@@ -264,10 +265,26 @@ def build_config(mode: str | None = None, connect: Sequence[str] = (),
         conf.insert_json5(p, json.dumps(v))
 
     eff_mode = get("mode") or "peer"
-    tls_on = tls is not None or bool(get("transport/link/tls/connect_certificate")
-                                      or get("transport/link/tls/listen_certificate"))
-    _finish(get, put, tls_on, eff_mode)
+    _finish(get, put, tls is not None or _tls_configured(get), eff_mode)
     return conf
+
+
+def _tls_configured(get: Any) -> bool:
+    return bool(get("transport/link/tls/connect_certificate")
+                or get("transport/link/tls/listen_certificate"))
+
+
+def config_endpoints(conf: "zenoh.Config") -> tuple[str, list[str], list[str], bool]:
+    """``(mode, listen, connect, tls)`` of a configuration (e.g. from :func:`build_config`):
+    the effective mode, its listen and connect endpoints (mode-dependent lists resolved for
+    that mode; Zenoh's defaults where nothing is set) and whether a TLS certificate is set."""
+    def get(p: str) -> Any:
+        return json.loads(conf.get_json(p))
+
+    mode = get("mode") or "peer"
+    return (mode, [str(e) for e in _endpoints_for(get("listen/endpoints"), mode)],
+            [str(e) for e in _endpoints_for(get("connect/endpoints"), mode)],
+            _tls_configured(get))
 
 
 def write_json5(config: dict[str, Any], path: str | os.PathLike[str], *,
