@@ -1,6 +1,7 @@
 """Helpers for the node, recorder and end-to-end tests: small experiment files, node
-subprocesses that are always killed, isolated Zenoh options (peer mode, explicit loopback
-endpoints on free ports, no multicast scouting, a distinct robot id per test)."""
+subprocesses that are always killed (the ``procs`` fixture of conftest.py), isolated Zenoh
+options and sessions (peer mode, explicit loopback endpoints on free ports, no multicast
+scouting, a distinct robot id per test)."""
 
 from __future__ import annotations
 
@@ -12,8 +13,10 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+
+import zenoh
 
 from mwomr_hil.nodes.runtime import ZenohOptions, free_tcp_port
 
@@ -64,6 +67,15 @@ def isolated(listen: str | None = None, connect: tuple[str, ...] = ()) -> ZenohO
                         multicast_scouting=False)
 
 
+@contextlib.contextmanager
+def linked_sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    """Two sessions of this process on a fresh endpoint: (the listening one, the one connected
+    to it); both closed at the end."""
+    ep = endpoint()
+    with isolated(listen=ep).open() as s1, isolated(connect=(ep,)).open() as s2:
+        yield s1, s2
+
+
 def node_cmd(name: str, config: Path, zopts: ZenohOptions, *extra: str) -> list[str]:
     return [sys.executable, "-m", "mwomr_hil.cli", "node", name, "--config", str(config),
             *zopts.to_args(), *extra]
@@ -85,6 +97,21 @@ class Procs:
         p.log_path = log.name  # type: ignore[attr-defined]
         self.procs.append(p)
         return p
+
+    def start_node(self, name: str, config: Path, zopts: ZenohOptions,
+                   *extra: str) -> subprocess.Popen[bytes]:
+        """``mwomr-hil node NAME --config CONFIG`` with the Zenoh options ``zopts``."""
+        return self.start(node_cmd(name, config, zopts, *extra), name)
+
+    def start_nodes(self, names: Iterable[str], config: Path,
+                    zopts: ZenohOptions) -> dict[str, subprocess.Popen[bytes]]:
+        return {n: self.start_node(n, config, zopts) for n in names}
+
+    def stop(self, p: subprocess.Popen[bytes], sig: int = signal.SIGINT,
+             timeout_s: float = 30) -> int:
+        """Send ``sig`` and wait for the exit status (a liveness bound, not a timing one)."""
+        p.send_signal(sig)
+        return p.wait(timeout=timeout_s)
 
     def kill_all(self) -> None:
         for p in self.procs:

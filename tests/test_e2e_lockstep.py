@@ -38,8 +38,8 @@ from mwomr_hil.msgs.types import SCHEMA_NAMES
 from mwomr_hil.nodes.controller import ControllerNode
 from mwomr_hil.nodes.trials import load_trials
 
-from nodes_support import (Procs, endpoint, isolated, log_of, node_cmd, pid_alive, robot_id,
-                           wait_until, write_experiment)
+from nodes_support import (Procs, endpoint, isolated, log_of, pid_alive, robot_id, wait_until,
+                           write_experiment)
 
 ROOT = Path(__file__).resolve().parents[1]
 LEMNISCATE = ROOT / "experiments" / "paper_lemniscate.yaml"
@@ -55,15 +55,6 @@ PUBLISHED = {keys.ENCODERS, keys.IMU, keys.LIDAR, keys.ESTIMATE, keys.REF, keys.
 #: at 10 Hz)
 PER_STEP = {keys.ENCODERS, keys.IMU, keys.ESTIMATE, keys.REF, keys.CMD,
             keys.APPLIED, keys.DIAG, keys.TRUTH, keys.CLOCK, keys.TF}
-
-
-@pytest.fixture
-def procs(tmp_path: Path) -> Any:
-    p = Procs(tmp_path)
-    try:
-        yield p
-    finally:
-        p.kill_all()
 
 
 def _on_robot(exp: ExperimentSpec, robot: str) -> ExperimentSpec:
@@ -205,8 +196,7 @@ def test_lockstep_without_reply_faults_with_the_reason(tmp_path: Path, procs: Pr
     _, trials, _ = load_trials(cfg)
     ep = endpoint()
     node_opts = isolated(connect=(ep,))
-    for name in ("twin", "estimator"):  # nodes: external
-        procs.start(node_cmd(name, cfg, node_opts), name)
+    procs.start_nodes(("twin", "estimator"), cfg, node_opts)  # nodes: external
     with isolated(listen=ep).open() as mgr_s, node_opts.open() as ctrl_s:
         ctrl = SilentController(ctrl_s, trials, robot, source=str(cfg))
         th = threading.Thread(target=ctrl.run, daemon=True)
@@ -298,15 +288,14 @@ def test_external_nodes_started_elsewhere(tmp_path: Path, procs: Procs) -> None:
     exp = load_experiment(cfg)
     ep = endpoint()
     with_manager = isolated(connect=(ep,))
-    procs.start(node_cmd("twin", cfg, isolated(listen=ep)), "twin")
+    procs.start_node("twin", cfg, isolated(listen=ep))
     (res,), _ = run_experiment_distributed(exp, tmp_path / "one", zenoh=with_manager,
                                            nodes="external", progress_bar=False)
     # only the twin is up: the trial faults, naming who is missing and how to start them
     assert res.faulted is not None and "node(s) controller, estimator of robot" in res.faulted
     assert "not alive within timeouts.startup_s = 3 s" in res.faulted
     assert "mwomr-hil node NAME --config" in res.faulted
-    for name in ("estimator", "controller"):
-        procs.start(node_cmd(name, cfg, isolated(connect=(ep,))), name)
+    procs.start_nodes(("estimator", "controller"), cfg, isolated(connect=(ep,)))
     (res,), (path,) = run_experiment_distributed(exp, tmp_path / "two", zenoh=with_manager,
                                                  nodes="external", progress_bar=False)
     assert res.faulted is None and path is not None

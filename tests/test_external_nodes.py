@@ -31,18 +31,9 @@ from mwomr_hil.experiment.runner import run_trial_inprocess
 from mwomr_hil.msgs import keys
 from mwomr_hil.msgs.types import VERSION
 from mwomr_hil.security.clock import ClockServer, node_info
-from nodes_support import Procs, endpoint, isolated, log_of, node_cmd, robot_id, write_experiment
+from nodes_support import Procs, endpoint, isolated, log_of, robot_id, write_experiment
 
 SERIES = ("t", "truth", "ref", "est", "u_cmd", "u", "s", "k_hat", "phase")
-
-
-@pytest.fixture
-def procs(tmp_path: Path) -> Any:
-    p = Procs(tmp_path)
-    try:
-        yield p
-    finally:
-        p.kill_all()
 
 
 def external_yaml(tmp_path: Path, robot: str, startup_s: float, duration: float = 1.0) -> Path:
@@ -63,8 +54,7 @@ def test_run_exits_1_naming_the_missing_node(tmp_path: Path, procs: Procs) -> No
     robot = robot_id()
     cfg = external_yaml(tmp_path, robot, startup_s=3.0)
     ep = endpoint()
-    for name in ("twin", "estimator"):  # the controller is never started
-        procs.start(node_cmd(name, cfg, isolated(connect=(ep,))), name)
+    procs.start_nodes(("twin", "estimator"), cfg, isolated(connect=(ep,)))  # no controller
     r = run_cli(cfg, tmp_path / "out", "--listen", ep, "--no-multicast-scouting")
     assert r.returncode == 1, r.stderr
     assert f"node(s) controller of robot {robot!r} not alive within timeouts.startup_s " \
@@ -123,8 +113,7 @@ def test_external_nodes_report_clock_offset_and_latency(tmp_path: Path, procs: P
     robot = robot_id()
     cfg = external_yaml(tmp_path, robot, startup_s=30.0)
     ep = endpoint()
-    node_procs = {n: procs.start(node_cmd(n, cfg, isolated(connect=(ep,))), n)
-                  for n in NODE_NAMES}
+    node_procs = procs.start_nodes(NODE_NAMES, cfg, isolated(connect=(ep,)))
     r = run_cli(cfg, tmp_path / "out", "--listen", ep, "--no-multicast-scouting")
     assert r.returncode == 0, r.stderr + "".join(log_of(p) for p in node_procs.values())
     (entry,) = json.loads((tmp_path / "out" / "report.json").read_text())["trials"]

@@ -5,12 +5,14 @@ twice; node processes run as real subprocesses on real sessions."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import signal
 import stat
 import subprocess
 import sys
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -25,23 +27,14 @@ from mwomr_hil.nodes.runtime import (UNIX_PATH_MAX, Node, NodeError, ZenohOption
                                      unix_endpoint, unix_socket_dir)
 from mwomr_hil.nodes.trials import load_trials, trial_digest
 
-from nodes_support import (Procs, endpoint, isolated, log_of, node_cmd, robot_id, wait_until,
-                           write_experiment)
+from nodes_support import (Procs, endpoint, isolated, linked_sessions, log_of, robot_id,
+                           wait_until, write_experiment)
 
 GARBAGE = [
     b"not json at all",  # not JSON
     b'{"timestamp":{"sec":1,"nsec":2},"seq":0,"u":[1,2,3,4],"bogus":1}',  # unknown field
     b'{"timestamp":{"sec":1,"nsec":2},"seq":0,"u":[1,2,3]}',  # wrong length
 ]
-
-
-@pytest.fixture
-def procs(tmp_path: Path) -> Any:
-    p = Procs(tmp_path)
-    try:
-        yield p
-    finally:
-        p.kill_all()
 
 
 class Watcher:
@@ -81,6 +74,24 @@ class Watcher:
     def is_alive(self, node: str) -> bool:
         with self._lock:
             return node in self.alive
+
+
+@contextlib.contextmanager
+def watching(robot: str) -> Iterator[tuple[zenoh.Session, Watcher, ZenohOptions]]:
+    """A test session listening on a fresh endpoint, its :class:`Watcher`, and the Zenoh
+    options for a node to connect to it."""
+    ep = endpoint()
+    with isolated(listen=ep).open() as s:
+        yield s, Watcher(s, robot), isolated(connect=(ep,))
+
+
+def start_watched(procs: Procs, watcher: Watcher, name: str, cfg: Path,
+                  zopts: ZenohOptions) -> subprocess.Popen[bytes]:
+    """Start node ``name`` and wait for its liveliness token (or for it to exit)."""
+    p = procs.start_node(name, cfg, zopts)
+    wait_until(lambda: watcher.is_alive(name) or p.poll() is not None, 30,
+               f"{name}'s liveliness token")
+    return p
 
 
 # ------------------------------------------------------------------------------ pure parts
@@ -148,8 +159,7 @@ class _Echo(Node):
 
 def test_node_counts_malformed_payloads_logs_once_per_kind_and_closes_twice() -> None:
     robot = robot_id()
-    ep = endpoint()
-    with isolated(listen=ep).open() as s1, isolated(connect=(ep,)).open() as s2:
+    with linked_sessions() as (s1, s2):
         watcher = Watcher(s2, robot)
         node = _Echo(s1, robot)
         with node:
@@ -184,18 +194,13 @@ def test_node_process_exits_0_on_signal(tmp_path: Path, procs: Procs, name: str,
                                         sig: int) -> None:
     robot = robot_id()
     cfg = write_experiment(tmp_path / "exp.yaml", robot=robot)
-    ep = endpoint()
-    with isolated(listen=ep).open() as s:
-        watcher = Watcher(s, robot)
-        p = procs.start(node_cmd(name, cfg, isolated(connect=(ep,))), name)
-        wait_until(lambda: watcher.is_alive(name) or p.poll() is not None, 30,
-                   f"{name}'s liveliness token")
+    with watching(robot) as (s, watcher, node_opts):
+        p = start_watched(procs, watcher, name, cfg, node_opts)
         assert p.poll() is None, log_of(p)
         wait_until(lambda: watcher.last(name) is not None, 10, f"{name}'s status")
         st = watcher.last(name)
         assert st is not None and st.pid == p.pid and st.state == "idle"
-        p.send_signal(sig)
-        assert p.wait(timeout=30) == 0, log_of(p)
+        assert procs.stop(p, sig) == 0, log_of(p)
         wait_until(lambda: not watcher.is_alive(name), 10, "the token to go away")
 
 
@@ -212,15 +217,11 @@ def test_malformed_payload_on_input_key_is_counted_not_fatal(tmp_path: Path,
     cfg = write_experiment(tmp_path / "exp.yaml", robot=robot)
     _, trials, _ = load_trials(cfg)
     trial = next(iter(trials.values()))
-    ep = endpoint()
-    with isolated(listen=ep).open() as s:
-        watcher = Watcher(s, robot)
+    with watching(robot) as (s, watcher, node_opts):
         # stand-ins for the controller's peers, so that it can become ready
         tokens = [s.liveliness().declare_token(keys.Keys(robot).key(keys.alive(n)))
                   for n in ("twin", "estimator")]
-        p = procs.start(node_cmd("controller", cfg, isolated(connect=(ep,))), "controller")
-        wait_until(lambda: watcher.is_alive("controller") or p.poll() is not None, 30,
-                   "the controller's token")
+        p = start_watched(procs, watcher, "controller", cfg, node_opts)
         k = keys.Keys(robot)
         for payload in GARBAGE:
             s.put(k.key(keys.ESTIMATE), payload)
@@ -236,8 +237,7 @@ def test_malformed_payload_on_input_key_is_counted_not_fatal(tmp_path: Path,
         st = watcher.last("controller")
         assert st is not None and st.state == "ready", st
         del tokens
-        p.send_signal(signal.SIGINT)
-        assert p.wait(timeout=30) == 0, log_of(p)
+        assert procs.stop(p) == 0, log_of(p)
 
 
 def test_node_refuses_a_trial_whose_config_differs(tmp_path: Path, procs: Procs) -> None:
@@ -245,12 +245,8 @@ def test_node_refuses_a_trial_whose_config_differs(tmp_path: Path, procs: Procs)
     cfg = write_experiment(tmp_path / "exp.yaml", robot=robot)
     _, trials, _ = load_trials(cfg)
     trial = next(iter(trials.values()))
-    ep = endpoint()
-    with isolated(listen=ep).open() as s:
-        watcher = Watcher(s, robot)
-        p = procs.start(node_cmd("estimator", cfg, isolated(connect=(ep,))), "estimator")
-        wait_until(lambda: watcher.is_alive("estimator") or p.poll() is not None, 30,
-                   "the estimator's token")
+    with watching(robot) as (s, watcher, node_opts):
+        p = start_watched(procs, watcher, "estimator", cfg, node_opts)
         _send(s, robot, "prepare", trial.name, "0" * 64, 0)
         wait_until(lambda: (st := watcher.last("estimator")) is not None
                    and st.state == "faulted", 20, "the refusal")
@@ -263,8 +259,7 @@ def test_node_refuses_a_trial_whose_config_differs(tmp_path: Path, procs: Procs)
                    and st.state == "faulted", 20, "the unknown-trial refusal")
         reason = watcher.last("estimator").reason  # type: ignore[union-attr]
         assert "'no-such-trial' is not one this node serves" in reason and "csmc" in reason
-        p.send_signal(signal.SIGINT)
-        assert p.wait(timeout=30) == 0, log_of(p)
+        assert procs.stop(p) == 0, log_of(p)
 
 
 def test_node_cli_bad_config_exits_2_with_a_message(tmp_path: Path) -> None:

@@ -20,7 +20,7 @@ from mwomr_hil.msgs import keys
 from mwomr_hil.msgs.codec import decode, encode, json_schema, ns_to_time, time_to_ns
 from mwomr_hil.msgs.types import SCHEMA_NAMES, WheelCommand
 
-from nodes_support import Procs, endpoint, isolated, robot_id, wait_until
+from nodes_support import Procs, endpoint, isolated, linked_sessions, robot_id, wait_until
 from test_msgs_schema import examples
 
 N = 40  # messages per key
@@ -32,11 +32,10 @@ def _concrete(suffix: str) -> str:
 
 def test_every_key_recorded_with_schema_counts_and_seq(tmp_path: Path) -> None:
     robot = robot_id()
-    ep = endpoint()
     path = tmp_path / "rec.mcap"
     ex = examples()
     k = keys.Keys(robot)
-    with isolated(listen=ep).open() as s1, isolated(connect=(ep,)).open() as s2:
+    with linked_sessions() as (s1, s2):
         rec = Recorder(s1, robot, path).start()
         rec.add_metadata("mwomr.test", {"hello": "world"})
         pubs = {sfx: s2.declare_publisher(k.key(_concrete(sfx))) for sfx in keys.TOPICS}
@@ -102,15 +101,6 @@ RECORDER_SCRIPT = textwrap.dedent("""
         print("recording", flush=True)
         time.sleep(120)
 """)
-
-
-@pytest.fixture
-def procs(tmp_path: Path) -> Any:
-    p = Procs(tmp_path)
-    try:
-        yield p
-    finally:
-        p.kill_all()
 
 
 def test_killed_recorder_leaves_a_file_readable_by_linear_scan(tmp_path: Path,
