@@ -566,6 +566,23 @@ class _Wheels(Schema):
         return tuple(v)
 
 
+#: keys of each injected fault type (mwomr_hil.plant.faults; start_s / end_s are common)
+FAULT_FIELDS: dict[str, dict[str, Schema]] = {
+    "motor_gain": {"factor": Num(ge=0), "wheels": _Wheels()},
+    "supply_sag": {"u_max": Num(gt=0, unit="V")},
+    "command_drop": {"deadman_s": Num(ge=0, unit="s")},
+    "command_delay": {"delay_s": Num(gt=0, unit="s")},
+    "encoder_stuck": {"wheels": _Wheels()},
+    "sensor_blackout": {"sensor": Str(choices=("encoders", "imu", "lidar"))},
+    "gyro_bias_step": {"bias": Num(unit="rad/s")},
+}
+FAULT_REQUIRED: dict[str, tuple[str, ...]] = {
+    "motor_gain": ("start_s", "factor"), "supply_sag": ("start_s", "u_max"),
+    "command_drop": ("start_s",), "command_delay": ("start_s", "delay_s"),
+    "encoder_stuck": ("start_s",), "sensor_blackout": ("start_s", "sensor"),
+    "gyro_bias_step": ("start_s", "bias"),
+}
+
 ROBOT_PRESETS: dict[str, RobotParams] = {"paper": PAPER}
 
 _POS = lambda unit="": Num(gt=0, unit=unit)  # noqa: E731
@@ -583,6 +600,9 @@ _PLANT = Map({
     "u_max": Num(gt=0, nullable=True, unit="V"),
     "initial_omega": Vec(4, Num(unit="rad/s"), broadcast=True, expand=True, what=_PER_WHEEL),
     "seed": Num(ge=0, integer=True),
+    "faults": Seq(Tagged(FAULT_FIELDS, common={"start_s": Num(ge=0, unit="s"),
+                                               "end_s": Num(gt=0, nullable=True, unit="s")},
+                         required=FAULT_REQUIRED, kind="fault")),
     "sensors": AnyMap(), "bridge": AnyMap(),
 })
 
@@ -882,6 +902,43 @@ def _cross_checks(ctx: _Ctx, doc: Any) -> None:
         seen[tname] = i
 
 
+def _fault_windows(ctx: _Ctx, plant: PlantSpec, doc: dict[str, Any], taken: set[str]
+                   ) -> tuple[MetricWindow, ...]:
+    """Check ``plant.faults`` against the plant (mwomr_hil.plant.faults) and the trial, and
+    give each fault a metric window over its active time (``fault1-motor_gain`` ...), unless
+    ``windows`` already has one of that name."""
+    if not plant.faults:
+        return ()
+    from ..estimation.pluggable import estimator_type
+    from ..plant.faults import SENSOR_TYPES, FaultError, parse_faults
+    try:
+        faults = parse_faults(plant.faults)
+    except FaultError as exc:
+        ctx.err_at("plant.faults", str(exc))
+        return ()
+    duration = doc.get("duration_s", TrialSpec.duration_s)
+    out = []
+    for f in faults:
+        p = f"plant.faults[{f.index}]"
+        if _ok(duration) and f.start_ns >= duration * 1e9:
+            ctx.err_at(p + ".start_s", f"the fault starts at {_fmt(f.start_ns / 1e9)} s, at or "
+                                       f"after the end of the trial (duration_s = "
+                                       f"{_fmt(duration)})")
+        if f.end_ns is not None and f.end_ns <= f.start_ns:
+            ctx.err_at(p + ".end_s", f"end_s ({_fmt(f.end_ns / 1e9)}) must be > start_s "
+                                     f"({_fmt(f.start_ns / 1e9)})")
+        if f.type in SENSOR_TYPES and estimator_type(dict(doc.get("estimator") or {})) != "ekf":
+            ctx.err_at(p + ".type", f"a {f.type} fault acts on the sensor models, which run "
+                                    f"with the EKF estimator only: set estimator: {{type: ekf}} "
+                                    f"or remove the fault")
+        if plant.type != "twin":
+            ctx.err_at(p, "faults are injected by the virtual twin: plant.type must be twin")
+        if f.label() not in taken:
+            out.append(MetricWindow(f.label(), f.start_ns / 1e9,
+                                    None if f.end_ns is None else f.end_ns / 1e9))
+    return tuple(out)
+
+
 def _build(ctx: _Ctx, doc: dict[str, Any], raw: dict[str, Any]) -> ExperimentSpec:
     # robot (spec section 2)
     rob = dict(doc.get("robot") or {})
@@ -906,10 +963,12 @@ def _build(ctx: _Ctx, doc: dict[str, Any], raw: dict[str, Any]) -> ExperimentSpe
     pl = dict(doc.get("plant") or {})
     mismatch = pl.pop("mismatch", {}) or {}
     pl["disturbances"] = tuple(dict(d) for d in pl.get("disturbances", ()))
+    pl["faults"] = tuple(dict(f) for f in pl.get("faults", ()))
     plant = PlantSpec(**pl, **mismatch)
 
     windows = tuple(MetricWindow(w["name"], w.get("start_s", 0.0), w.get("end_s"))
                     for w in doc.get("windows", [])) or (MetricWindow("whole"),)
+    windows += _fault_windows(ctx, plant, doc, {w.name for w in windows})
     g = doc.get("pass")
     gates = None if g is None else Gates(after_s=g.get("after_s", 0.0),
                                          maxe=dict(g.get("maxe", {})),

@@ -327,6 +327,7 @@ def build_report(exp: ExperimentSpec, trials: Sequence[TrialSpec],
             "estimation": _estimation_stats(result),
             "metrics_vs_estimate": axis_stats(result.error("estimate")),
             "hosts": dict(result.meta.get("hosts") or {}),  # issue 6 (nodes: external)
+            "faults": [dict(f) for f in trial.plant.faults],  # plant.faults, as configured
         }
         entries.append(entry)
     figs: dict[str, Path] = {}
@@ -528,6 +529,10 @@ def _config_lines(exp: ExperimentSpec, trials: Sequence[TrialSpec],
             "; ".join(_disturbance_text(d) for d in pl.disturbances) or "none"),
         f"- initial wheel speeds {_fmt_value(list(pl.initial_omega))} rad/s",
     ]
+    if pl.faults:
+        from ..plant.faults import describe, parse_faults
+        lines.append("- injected faults (plant.faults; each has a metric window of its name): "
+                     + "; ".join(describe(parse_faults(pl.faults))))
     if pl.sensors:
         lines.append(f"- sensors: {_fmt_value(pl.sensors)}")
     if t0.estimator:

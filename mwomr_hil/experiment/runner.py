@@ -95,16 +95,17 @@ def _default_factory(spec: ControllerSpec, robot: RobotParams,
 
 
 def build_twin(trial: TrialSpec) -> Twin:
-    """The twin for a trial: true parameters and disturbances from ``trial.plant``, starting
-    at ``trajectory.start_pose()`` with ``plant.initial_omega``."""
+    """The twin for a trial: true parameters, disturbances and the motor / command-link faults
+    from ``trial.plant``, starting at ``trajectory.start_pose()`` with ``plant.initial_omega``."""
     plant = trial.plant
     if plant.type != "twin":
         raise ValueError(f"trial {trial.name!r}: plant.type = {plant.type!r}; the in-process "
                          f"runner needs plant.type = 'twin'")
+    from ..plant.faults import parse_faults
     return Twin(trial.robot, TrueParams.from_spec(trial.robot, plant),
                 Disturbance.from_spec(plant), physics_rate_hz=trial.physics_rate_hz,
                 u_max=plant.u_max, pose0=trial.trajectory.start_pose(),
-                omega0=plant.initial_omega)
+                omega0=plant.initial_omega, faults=parse_faults(plant.faults))
 
 
 def _empty(n: int, m: int) -> np.ndarray:

@@ -41,6 +41,8 @@ class PlantSpec:
     seed: int = 0
     sensors: dict[str, Any] = field(default_factory=dict)  # sensor models (estimation issue)
     bridge: dict[str, Any] = field(default_factory=dict)  # bridge / driver settings
+    #: injected faults: motors, command link, sensors (see mwomr_hil.plant.faults)
+    faults: tuple[dict[str, Any], ...] = ()
 
 
 @dataclass(frozen=True)

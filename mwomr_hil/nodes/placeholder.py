@@ -29,6 +29,7 @@ import numpy as np
 from ..model.kinematics import wheel_to_global
 from ..model.params import PAPER, RobotParams
 from ..estimation.pluggable import DEFAULT_ESTIMATOR, EkfPlugin, estimator_type
+from ..plant.faults import SensorFaults, parse_faults
 from ..plant.sensors import EncoderSample, LidarScan, SensorSuite
 
 
@@ -179,13 +180,23 @@ class ModelSensors:
     def __init__(self, trial: Any) -> None:
         self.suite = SensorSuite.from_config(dict(trial.plant.sensors or {}),
                                              seed=trial.plant.seed, robot=trial.robot)
+        #: the trial's sensor faults (plant.faults: encoder_stuck, sensor_blackout, ...)
+        self.faults = SensorFaults(parse_faults(getattr(trial.plant, "faults", ())))
 
     def reset(self, twin: Any) -> None:
         self.suite.reset(int(twin.t_ns))
+        self.faults.reset()
 
     def observe(self, twin: Any) -> Iterator[Sample]:
-        """The step's samples, each as its sensor produces it (encoders, IMU, lidar)."""
+        """The step's samples, each as its sensor produces it (encoders, IMU, lidar), through
+        the trial's sensor faults."""
+        faults = self.faults
         for s in self.suite.iter_observe(twin):
+            if faults:
+                s = faults.apply("encoders" if isinstance(s, EncoderSample) else "lidar"
+                                 if isinstance(s, LidarScan) else "imu", s)
+                if s is None:
+                    continue
             if isinstance(s, EncoderSample):
                 w = s.omega.tolist()
                 c = s.counts.tolist()

@@ -147,7 +147,7 @@ def trial_from_dict(d: dict[str, Any]) -> TrialSpec:
         trajectory = make_trajectory(kind, heading=heading, **traj)
         robot = RobotParams(**d.pop("robot"))
         plant_d = d.pop("plant")
-        plant = PlantSpec(**{k: (tuple(_tuples(x) for x in v) if k == "disturbances"
+        plant = PlantSpec(**{k: (tuple(_tuples(x) for x in v) if k in ("disturbances", "faults")
                                  else tuple(v) if isinstance(v, list) else v)
                              for k, v in plant_d.items()})
         windows = tuple(MetricWindow(**w) for w in d.pop("windows"))

@@ -30,6 +30,7 @@ from ..model.kinematics import h as h_matrix
 from ..model.kinematics import h_prime
 from ..model.params import PAPER, RobotParams
 from .disturbance import Disturbance
+from .faults import ActuatorFaults, Fault
 
 _PI4 = math.pi / 4.0
 _SQRT2 = math.sqrt(2.0)
@@ -108,12 +109,16 @@ class Twin:
         Initial pose [m, m, rad] and wheel speeds [rad/s].
     t0_ns
         Initial time [ns].
+    faults
+        Injected motor and command-link faults (:mod:`mwomr_hil.plant.faults`; sensor
+        faults in the list are ignored here), evaluated at the start of each :meth:`step`.
     """
 
     def __init__(self, robot: RobotParams = PAPER, true: TrueParams | None = None,
                  disturbance: Disturbance | None = None, physics_rate_hz: float = 1000.0,
                  u_max: float | None = None, pose0: Sequence[float] = (0.0, 0.0, 0.0),
-                 omega0: Sequence[float] = _ZERO4, t0_ns: int = 0) -> None:
+                 omega0: Sequence[float] = _ZERO4, t0_ns: int = 0,
+                 faults: Sequence[Fault] = ()) -> None:
         self.robot = robot
         self.true = true if true is not None else TrueParams.nominal(robot)
         self.disturbance = disturbance if disturbance is not None else Disturbance()
@@ -142,6 +147,8 @@ class Twin:
         self._kxy = robot.R * _SQRT2 / 4.0  # Eq. (5)/(7): x, y rows of (R/4) h
         self._kth = robot.R / (4.0 * robot.LW)  # Eq. (5)/(7): theta row
         self._u = _ZERO4  # last applied voltages [V]
+        self.faults = ActuatorFaults(faults)
+        self._gain: tuple[float, float, float, float] | None = None  # motor_gain factors
         self._dist_zero = self.disturbance.is_zero
         self._cache: list[float] = []  # delta/J on the half-step grid, flat [rad/s^2]
         self._cache_j0 = 0  # half-step index of _cache[0]
@@ -213,7 +220,8 @@ class Twin:
         with ``u`` the last applied (held) voltages."""
         d = self.disturbance.torque(self.t) if not self._dist_zero else np.zeros(4)
         J, b, Km = self.true.J, self.true.b, self.true.Km
-        return np.array([(Km[k] * self._u[k] - b[k] * self._w[k] - d[k]) / J[k]
+        g = self._gain or (1.0, 1.0, 1.0, 1.0)
+        return np.array([(g[k] * Km[k] * self._u[k] - b[k] * self._w[k] - d[k]) / J[k]
                          for k in range(4)])
 
     @property
@@ -230,11 +238,12 @@ class Twin:
                 "disturbance": self.disturbance.describe()}
 
     # ---------------------------------------------------------------- actuator
-    def limit(self, u_cmd: Sequence[float]) -> tuple[float, float, float, float]:
+    def limit(self, u_cmd: Sequence[float], u_max: float | None = None
+              ) -> tuple[float, float, float, float]:
         """Actuator: clip to ``[-u_max, u_max]``, non-finite -> 0 V (both counted)."""
         if len(u_cmd) != 4:
             raise ValueError(f"u_cmd has {len(u_cmd)} elements: expected 4 voltages (wheels 1..4)")
-        um = self.u_max
+        um = self.u_max if u_max is None else u_max
         out = []
         for v in u_cmd:
             v = float(v)
@@ -259,12 +268,24 @@ class Twin:
         dt_ns = int(dt_ns)
         if dt_ns < 0:
             raise ValueError(f"dt_ns = {dt_ns}: must be >= 0")
-        u = self.limit(u_cmd)
+        af = self.faults
+        if af:  # injected faults: the command link, the supply, the motors' torque
+            if len(u_cmd) != 4:
+                raise ValueError(f"u_cmd has {len(u_cmd)} elements: expected 4 voltages "
+                                 f"(wheels 1..4)")
+            u_cmd = af.link(self._t_ns, tuple(u_cmd))
+            um, self._gain = af.limit_and_gain(self._t_ns, self.u_max)
+            u = self.limit(u_cmd, um)
+        else:
+            u = self.limit(u_cmd)
         self._u = u
         self.n_steps += 1
         if dt_ns == 0:
             return
         kmj = self._kmj
+        if self._gain is not None:
+            g = self._gain
+            kmj = (kmj[0] * g[0], kmj[1] * g[1], kmj[2] * g[2], kmj[3] * g[3])
         a = (kmj[0] * u[0], kmj[1] * u[1], kmj[2] * u[2], kmj[3] * u[3])  # Km u / J [rad/s^2]
         h_ns = self.h_ns
         t_ns = self._t_ns
