@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 #: name -> (module, help). The module defines ``add_arguments(parser)`` and ``main(args) -> int``.
@@ -52,7 +53,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mwomr-hil {args.command}: not available in this build ({args._missing})",
               file=sys.stderr)
         return 2
-    return int(importlib.import_module(args._module).main(args) or 0)
+    try:
+        return int(importlib.import_module(args._module).main(args) or 0)
+    except BrokenPipeError:  # `mwomr-hil check X | head`: the reader left; no traceback
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # Python flushes stdout again at exit
+        return 141  # 128 + SIGPIPE, what a shell reports for a command killed by it
 
 
 if __name__ == "__main__":
