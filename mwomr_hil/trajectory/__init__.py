@@ -1,7 +1,7 @@
-"""Reference trajectories (pure): lemniscate, circle, line, hold."""
+"""Reference trajectories (pure): lemniscate, circle, line, hold, waypoints."""
 
 from .base import (TRAJECTORIES, Circle, Heading, Hold, Lemniscate, Line, RefSample, Trajectory,
-                   make_trajectory)
+                   TrajectoryError, Waypoints, make_trajectory)
 
 __all__ = ["TRAJECTORIES", "Circle", "Heading", "Hold", "Lemniscate", "Line", "RefSample",
-           "Trajectory", "make_trajectory"]
+           "Trajectory", "TrajectoryError", "Waypoints", "make_trajectory"]
