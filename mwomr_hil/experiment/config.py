@@ -28,6 +28,9 @@ YAML shape (all keys but ``name``, ``trajectory`` and ``controllers`` optional):
     robot: {params: paper, Km: 0.8}   # a preset plus explicit R, L, W, J0, b0, Km, u_max
     trajectory: {type: lemniscate, size_m: 1.0, period_s: 40, phase: 0, center: [0, 0],
                  heading: {offset: 0, amplitude: 0.3}, start_offset: [0.05, -0.05, 0.0]}
+                                      # or circle, line, hold, or {type: waypoints, points:
+                                      # [[0, 0, 0], [1, 0, 1.57]], duration_s: 20}
+                                      # (docs/trajectories.md)
     controllers: [csmc, {name: bfanftsmc, params: {eps: 0.02}, options: {linear_zone: true},
                          label: BF+fixes}]
     control_rate_hz: 100              # [Hz]
@@ -64,7 +67,7 @@ from ..control import CONTROLLER_OPTIONS as _CONTROL_OPTIONS
 from ..control import CONTROLLER_PARAMS as _CONTROL_PARAMS
 from ..control import ParamError, check_params
 from ..model.params import PAPER, RobotParams
-from ..trajectory.base import TRAJECTORIES, make_trajectory
+from ..trajectory.base import TRAJECTORIES, TrajectoryError, make_trajectory
 from .spec import ControllerSpec, ExperimentSpec, Gates, MetricWindow, PlantSpec, TrialSpec
 
 __all__ = ["ConfigError", "load_experiment", "parse_experiment", "CONTROLLER_PARAMS",
@@ -497,7 +500,15 @@ TRAJECTORY_FIELDS: dict[str, dict[str, Schema]] = {
                "phase": Num(), "center": _XY()},
     "line": {"start": _XY(), "velocity": Vec(2, what="(vx, vy) [m/s]")},
     "hold": {"point": _XY()},
+    # a C2 spline through [x, y] or [x, y, theta] points; the number of points, their shape,
+    # repeats, the timing (one of times_s, duration_s, speed_m_s) and increasing times are
+    # checked by mwomr_hil.trajectory.Waypoints, reported here at the offending entry
+    "waypoints": {"points": Seq(Seq(Num())), "times_s": Seq(Num(unit="s")),
+                  "duration_s": Num(gt=0, unit="s"), "speed_m_s": Num(gt=0, unit="m/s"),
+                  "closed": Bool(), "unwrap_heading": Bool()},
 }
+#: keys a trajectory type cannot do without
+TRAJECTORY_REQUIRED: dict[str, tuple[str, ...]] = {"waypoints": ("points",)}
 
 _HEADING = Map({"offset": Num(), "amplitude": Num(), "omega": Num(nullable=True),
                 "phase": Num()})
@@ -749,7 +760,8 @@ TOP = Map({
 
 
 def _top() -> Map:
-    traj = Tagged(_trajectory_variants(), common=_TRAJ_COMMON, kind="trajectory")
+    traj = Tagged(_trajectory_variants(), common=_TRAJ_COMMON, required=TRAJECTORY_REQUIRED,
+                  kind="trajectory")
     return Map({**TOP.fields, "trajectory": traj}, required=TOP.required)
 
 
@@ -898,6 +910,10 @@ def _build(ctx: _Ctx, doc: dict[str, Any], raw: dict[str, Any]) -> ExperimentSpe
     heading = tr.pop("heading", None)
     try:
         trajectory = make_trajectory(kind, heading=heading, **tr)
+    except TrajectoryError as exc:  # names the key: report it at that entry's line
+        ctx.report([f"{_join('trajectory', exc.key) if exc.key else 'trajectory'}: "
+                    f"{exc.message}"])
+        return ExperimentSpec(name=doc["name"], trials=())
     except (TypeError, ValueError) as exc:
         ctx.err_at("trajectory", f"cannot build the {kind} trajectory: {exc}")
         return ExperimentSpec(name=doc["name"], trials=())
