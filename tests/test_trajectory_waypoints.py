@@ -435,3 +435,15 @@ def test_closed_loop_tracks_a_closed_waypoint_loop():
     e = np.abs(r.error())
     assert e[:, :2].max() > 5e-3  # the start transient is there (the bound below is not trivial)
     assert np.all(e[r.t >= 70.0, :2].max(axis=0) < BOUND[:2])
+
+
+def test_report_says_how_the_heading_is_made() -> None:
+    """report.md's configuration: a spline through the points' theta for [x, y, theta]
+    waypoints, the heading profile otherwise (it used to print 'theta_d = 0 + 0 sin(...)')."""
+    from mwomr_hil.experiment.report import _heading_line
+    from mwomr_hil.trajectory import make_trajectory
+    w3 = make_trajectory("waypoints", points=[[0, 0, 0], [1, 0, 1.0], [1, 1, 2.0]],
+                         duration_s=10)
+    assert "spline through the waypoints' θ" in _heading_line(w3, {})
+    w2 = make_trajectory("waypoints", points=[[0, 0], [1, 0], [1, 1]], duration_s=10)
+    assert _heading_line(w2, {"amplitude": 0.3}).startswith("- heading θ_d = 0 + 0.3 sin")

@@ -514,9 +514,7 @@ def _config_lines(exp: ExperimentSpec, trials: Sequence[TrialSpec],
         "below are this experiment's choices.",
         "",
         f"- trajectory: **{tr['type']}**, {traj}",
-        f"- heading θ_d = {_fmt_value(h.get('offset', 0.0))} + "
-        f"{_fmt_value(h.get('amplitude', 0.0))} sin(ω t + {_fmt_value(h.get('phase', 0.0))}) rad"
-        f" (ω: {'the trajectory ω' if h.get('omega') is None else _fmt_value(h['omega'])})",
+        _heading_line(t0.trajectory, h),
         f"- start offset from P_d(0): {_fmt_value(list(t0.trajectory.start_offset))} "
         "[m, m, rad]",
         f"- control rate {t0.control_rate_hz:g} Hz, physics rate {t0.physics_rate_hz:g} Hz, "
@@ -551,6 +549,18 @@ def _config_lines(exp: ExperimentSpec, trials: Sequence[TrialSpec],
         lines.append(f"- bound of the lumped disturbance D = h d (Eq. 20) from the torques: "
                      f"{_fmt_value(jsonable(d_bounds[0]))}")
     return lines + [""]
+
+
+def _heading_line(traj: Any, h: Mapping[str, Any]) -> str:
+    """How the reference heading is made: a waypoint path with [x, y, theta] points splines
+    theta through them; every other trajectory uses the heading profile."""
+    pts = getattr(traj, "points", None)
+    if pts and len(pts[0]) == 3:
+        return ("- heading θ_d: a cubic spline through the waypoints' θ "
+                f"({'shorter turn between points' if traj.unwrap_heading else 'as given'})")
+    return (f"- heading θ_d = {_fmt_value(h.get('offset', 0.0))} + "
+            f"{_fmt_value(h.get('amplitude', 0.0))} sin(ω t + {_fmt_value(h.get('phase', 0.0))})"
+            f" rad (ω: {'the trajectory ω' if h.get('omega') is None else _fmt_value(h['omega'])})")
 
 
 def _controller_lines(report: Mapping[str, Any]) -> list[str]:
