@@ -327,6 +327,7 @@ def build_report(exp: ExperimentSpec, trials: Sequence[TrialSpec],
             "estimation": _estimation_stats(result),
             "metrics_vs_estimate": axis_stats(result.error("estimate")),
             "hosts": dict(result.meta.get("hosts") or {}),  # issue 6 (nodes: external)
+            "faults": [dict(f) for f in trial.plant.faults],  # plant.faults, as configured
         }
         entries.append(entry)
     figs: dict[str, Path] = {}
@@ -513,9 +514,7 @@ def _config_lines(exp: ExperimentSpec, trials: Sequence[TrialSpec],
         "below are this experiment's choices.",
         "",
         f"- trajectory: **{tr['type']}**, {traj}",
-        f"- heading θ_d = {_fmt_value(h.get('offset', 0.0))} + "
-        f"{_fmt_value(h.get('amplitude', 0.0))} sin(ω t + {_fmt_value(h.get('phase', 0.0))}) rad"
-        f" (ω: {'the trajectory ω' if h.get('omega') is None else _fmt_value(h['omega'])})",
+        _heading_line(t0.trajectory, h),
         f"- start offset from P_d(0): {_fmt_value(list(t0.trajectory.start_offset))} "
         "[m, m, rad]",
         f"- control rate {t0.control_rate_hz:g} Hz, physics rate {t0.physics_rate_hz:g} Hz, "
@@ -528,6 +527,10 @@ def _config_lines(exp: ExperimentSpec, trials: Sequence[TrialSpec],
             "; ".join(_disturbance_text(d) for d in pl.disturbances) or "none"),
         f"- initial wheel speeds {_fmt_value(list(pl.initial_omega))} rad/s",
     ]
+    if pl.faults:
+        from ..plant.faults import describe, parse_faults
+        lines.append("- injected faults (plant.faults; each has a metric window of its name): "
+                     + "; ".join(describe(parse_faults(pl.faults))))
     if pl.sensors:
         lines.append(f"- sensors: {_fmt_value(pl.sensors)}")
     if t0.estimator:
@@ -546,6 +549,18 @@ def _config_lines(exp: ExperimentSpec, trials: Sequence[TrialSpec],
         lines.append(f"- bound of the lumped disturbance D = h d (Eq. 20) from the torques: "
                      f"{_fmt_value(jsonable(d_bounds[0]))}")
     return lines + [""]
+
+
+def _heading_line(traj: Any, h: Mapping[str, Any]) -> str:
+    """How the reference heading is made: a waypoint path with [x, y, theta] points splines
+    theta through them; every other trajectory uses the heading profile."""
+    pts = getattr(traj, "points", None)
+    if pts and len(pts[0]) == 3:
+        return ("- heading θ_d: a cubic spline through the waypoints' θ "
+                f"({'shorter turn between points' if traj.unwrap_heading else 'as given'})")
+    return (f"- heading θ_d = {_fmt_value(h.get('offset', 0.0))} + "
+            f"{_fmt_value(h.get('amplitude', 0.0))} sin(ω t + {_fmt_value(h.get('phase', 0.0))})"
+            f" rad (ω: {'the trajectory ω' if h.get('omega') is None else _fmt_value(h['omega'])})")
 
 
 def _controller_lines(report: Mapping[str, Any]) -> list[str]:
