@@ -36,15 +36,15 @@ from ..bridge.core import Bridge, BridgeConfig
 from ..bridge.errors import BridgeError
 from ..bridge.profiles import load_profile
 from ..bridge.protocol import HOST
-from ..bridge.settings import (SettingsError, TransportSettings, add_transport_arguments,
-                               from_args)
+from ..bridge.settings import TransportSettings
 from ..msgs import keys
 from ..msgs.codec import ns_to_time, time_to_ns
 from ..experiment.spec import TrialSpec
 from ..msgs.types import (AppliedCommand, Clock, Imu, TrialControl, WheelCommand,
                           WheelEncoders)
-from .runtime import (LOG_ERROR, LOG_INFO, LOG_WARNING, Node, NodeError, ZenohOptions,
-                      add_zenoh_arguments, configure_logging, now_ns, run_node_process)
+from .device_cli import DEVICE_ERRORS, add_device_arguments, device_main
+from .runtime import (LOG_ERROR, LOG_INFO, LOG_WARNING, Node, ZenohOptions, now_ns,
+                      run_node_process)
 
 
 class BridgeNode(Node):
@@ -221,23 +221,12 @@ def run(settings: TransportSettings, zopts: ZenohOptions, robot: str = "mwomr0",
         bridge.shutdown()
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--robot", default="mwomr0", metavar="ID", help="robot id")
-    parser.add_argument("--parent-pid", type=int, default=None, metavar="PID",
-                        help="exit when this process is gone")
-    parser.add_argument("--verbose", "-v", action="store_true", help="debug logging")
-    add_transport_arguments(parser)
-    add_zenoh_arguments(parser)
+add_arguments = add_device_arguments
 
 
 def main(args: argparse.Namespace) -> int:
     """``mwomr-hil node bridge``: exit 0 on SIGINT/SIGTERM, 2 on bad options."""
-    configure_logging(getattr(args, "verbose", False))
-    try:
-        settings = from_args(args)
-        if settings.backend == "serial" and not settings.serial_port:
-            raise SettingsError("--backend serial needs --serial-port PATH")
-        zopts = ZenohOptions.from_args(args)
+    def start(settings: TransportSettings, zopts: ZenohOptions) -> int:
         trials: dict[str, TrialSpec] = {}
         robot = args.robot or "mwomr0"
         if getattr(args, "config", None) or getattr(args, "trials_json", None):
@@ -249,9 +238,8 @@ def main(args: argparse.Namespace) -> int:
                 trials, robot = load_trials_json(args.trials_json, args.robot)
         return run(settings, zopts, robot, getattr(args, "name", None),
                    getattr(args, "parent_pid", None), trials)
-    except (SettingsError, BridgeError, NodeError, ValueError, OSError) as exc:
-        print(f"mwomr-hil node bridge: {exc}", file=sys.stderr)
-        return 2
+
+    return device_main(args, "bridge", start, errors=(*DEVICE_ERRORS, OSError))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -46,19 +46,16 @@ from typing import Any, ClassVar
 import zenoh
 
 from ..bridge.backend import DriverBackend, open_backend
-from ..bridge.errors import BridgeError
 from ..bridge.mcu_emulator import EmulatedRobot, LockstepTimeout, McuConfig, McuEmulator
 from ..bridge.profiles import load_profile
 from ..bridge.protocol import MCU, STATE_NAMES
-from ..bridge.settings import (SettingsError, TransportSettings, add_transport_arguments,
-                               from_args, plant_settings)
+from ..bridge.settings import SettingsError, TransportSettings, from_args, plant_settings
 from ..experiment.spec import TrialSpec
 from ..msgs import keys
-from ..msgs.codec import ns_to_time
-from ..msgs.types import FrameTransform, NodeStatus, Quaternion, TruePose, Vector3
-from .convert import BASE, WORLD, pose3, sample_to_message, truth_messages
-from .runtime import (LOG_INFO, LOG_WARNING, NodeError, ZenohOptions,
-                      add_zenoh_arguments, configure_logging, now_ns, run_node_process)
+from ..msgs.types import NodeStatus
+from .convert import sample_to_message, truth_messages
+from .device_cli import DEVICE_ERRORS, add_device_arguments, device_main
+from .runtime import LOG_INFO, LOG_WARNING, ZenohOptions, now_ns, run_node_process
 from .trial_node import TrialNode
 from .trials import timeout
 
@@ -366,35 +363,21 @@ def run_as_twin(args: argparse.Namespace, trials: dict[str, TrialSpec], robot: s
         return run(settings, zopts, robot, trials=trials, name="twin",
                    parent_pid=getattr(args, "parent_pid", None), source=source,
                    bridge_trials_args=targs)
-    except (SettingsError, BridgeError, NodeError, ValueError) as exc:
+    except DEVICE_ERRORS as exc:
         print(f"mwomr-hil node twin (behind the bridge): {exc}", file=sys.stderr)
         return 2
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--robot", default="mwomr0", metavar="ID", help="robot id")
-    parser.add_argument("--parent-pid", type=int, default=None, metavar="PID",
-                        help="exit when this process is gone")
-    parser.add_argument("--verbose", "-v", action="store_true", help="debug logging")
-    add_transport_arguments(parser)
-    add_zenoh_arguments(parser)
+add_arguments = add_device_arguments
 
 
 def main(args: argparse.Namespace) -> int:
     """``mwomr-hil node mcu-emulator`` standalone: exit 0 on SIGINT/SIGTERM, 2 on bad options."""
-    configure_logging(getattr(args, "verbose", False))
-    try:
-        settings = from_args(args)
-        if settings.backend == "serial" and not settings.serial_port:
-            raise SettingsError("--backend serial needs --serial-port PATH (where the "
-                                "emulator creates its pseudo-terminal)")
-        zopts = ZenohOptions.from_args(args)
-        return run(settings, zopts, args.robot or "mwomr0", name=getattr(args, "name", None),
-                   parent_pid=getattr(args, "parent_pid", None),
-                   sample_rate_hz=float(getattr(args, "sample_rate_hz", 100.0) or 100.0))
-    except (SettingsError, BridgeError, NodeError, ValueError) as exc:
-        print(f"mwomr-hil node mcu-emulator: {exc}", file=sys.stderr)
-        return 2
+    return device_main(args, "mcu-emulator", lambda settings, zopts: run(
+        settings, zopts, args.robot or "mwomr0", name=getattr(args, "name", None),
+        parent_pid=getattr(args, "parent_pid", None),
+        sample_rate_hz=float(getattr(args, "sample_rate_hz", 100.0) or 100.0)),
+        serial_port_hint=" (where the emulator creates its pseudo-terminal)")
 
 
 if __name__ == "__main__":  # pragma: no cover
