@@ -55,10 +55,24 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(importlib.import_module(args._module).main(args) or 0)
-    except BrokenPipeError:  # `mwomr-hil check X | head`: the reader left; no traceback
+    except BrokenPipeError:
+        if not _stdout_broken():
+            raise  # another pipe (a device, a child process): a real error
+        # `mwomr-hil check X | head`: the reader of stdout left; end quietly
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())  # Python flushes stdout again at exit
         return 141  # 128 + SIGPIPE, what a shell reports for a command killed by it
+
+
+def _stdout_broken() -> bool:
+    """True when stdout is a pipe whose reader has gone (poll reports POLLERR)."""
+    import select
+    try:
+        p = select.poll()
+        p.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & select.POLLERR for _, ev in p.poll(0))
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 if __name__ == "__main__":

@@ -125,21 +125,27 @@ def test_command_drop_holds_for_the_deadman_then_zeroes() -> None:
 
 
 def test_command_delay_applies_the_command_sent_delay_earlier() -> None:
-    """delay 30 ms at 10 ms steps: inside the window the command sent 3 steps earlier (once
-    one is due; the last delivered one is held until then)."""
+    """delay 30 ms at 10 ms steps, window 0.1-0.2 s: command k is 0.1 k V. Steps 10-12:
+    nothing due yet (the one sent at 0.10 s is due at 0.13 s), step 9's is held; steps 13-19:
+    the command sent 3 steps earlier; from 0.2 s the current one again."""
     tw = twin({"type": "command_delay", "delay_s": 0.03, "start_s": 0.1, "end_s": 0.2})
-    cmds = [(float(k), 0.0, 0.0, 0.0) for k in range(25)]
-    got = [g[0] for g in run(tw, [tuple(min(v, 7.0) for v in c) for c in cmds])]
-    assert got[:10] == [min(k, 7.0) for k in range(10)]
-    # steps 10, 11, 12: nothing due yet (sent at 0.10 s is due at 0.13 s): hold step 9's
-    assert got[10:13] == [7.0, 7.0, 7.0]
-    assert got[13:20] == [7.0] * 7  # due commands (all clipped at 7 V here)
-    tw2 = twin({"type": "command_delay", "delay_s": 0.03, "start_s": 0.1, "end_s": 0.2})
-    small = [(0.1 * k, 0.0, 0.0, 0.0) for k in range(25)]
-    g2 = [g[0] for g in run(tw2, small)]
-    assert g2[10:13] == [pytest.approx(0.9)] * 3
-    assert g2[13:20] == pytest.approx([0.1 * (k - 3) for k in range(13, 20)], abs=1e-15)
-    assert g2[20:] == pytest.approx([0.1 * k for k in range(20, 25)], abs=1e-15)
+    got = [g[0] for g in run(tw, [(0.1 * k, 0.0, 0.0, 0.0) for k in range(25)])]
+    assert got[:10] == pytest.approx([0.1 * k for k in range(10)], abs=1e-15)
+    assert got[10:13] == [pytest.approx(0.9, abs=1e-15)] * 3
+    assert got[13:20] == pytest.approx([0.1 * (k - 3) for k in range(13, 20)], abs=1e-15)
+    assert got[20:] == pytest.approx([0.1 * k for k in range(20, 25)], abs=1e-15)
+
+
+def test_after_the_watchdog_zeroed_a_delay_brings_no_stale_command() -> None:
+    """Drop 50-80 ms with a 20 ms watchdog inside a 30 ms delay (0-150 ms): the board is at
+    0 V from 80 ms (the last command it got was sent at 10 ms and delivered at 40 ms) and
+    stays there until the first command sent after the drop is due: sent at 80 ms, due at
+    110 ms (review finding: the pre-drop command came back at 80 ms)."""
+    tw = twin({"type": "command_drop", "start_s": 0.05, "end_s": 0.08, "deadman_s": 0.02},
+              {"type": "command_delay", "delay_s": 0.03, "start_s": 0.0, "end_s": 0.15})
+    got = [g[0] for g in run(tw, [(0.1 * k, 0.0, 0.0, 0.0) for k in range(16)])]
+    assert got[7:11] == [0.0, 0.0, 0.0, 0.0]  # 70 .. 100 ms
+    assert got[11] == pytest.approx(0.8, abs=1e-15)  # 110 ms: the command sent at 80 ms
 
 
 def test_faults_parse_once_and_ignore_the_sensor_ones() -> None:
@@ -183,6 +189,23 @@ def test_encoder_stuck_freezes_counts_and_loses_them() -> None:
         assert c(st, k)[0] == c(ref, k)[0] - lost
 
 
+def test_stuck_encoder_stays_stuck_through_a_blackout_and_reports_no_speed() -> None:
+    """encoder_stuck 0.1-0.5 s with an encoder blackout 0.2-0.3 s inside it: the counts
+    after the blackout are still the frozen ones (review finding: they jumped by what the
+    wheel turned during the blackout), and every sample while stuck reports speed 0."""
+    ref = _samples([])
+    st = _samples([{"type": "encoder_stuck", "wheels": [1], "start_s": 0.1, "end_s": 0.5},
+                   {"type": "sensor_blackout", "sensor": "encoders", "start_s": 0.2,
+                    "end_s": 0.3}])
+    frozen = ref[9]["encoders"][0].counts[0]
+    for k in range(10, 50):
+        if 20 <= k < 30:
+            assert st[k]["encoders"] == []
+            continue
+        e = st[k]["encoders"][0]
+        assert e.counts[0] == frozen and e.omega[0] == 0.0, k
+
+
 def test_blackout_and_gyro_bias() -> None:
     ref = _samples([])
     bo = _samples([{"type": "sensor_blackout", "sensor": "lidar", "start_s": 0.0,
@@ -224,6 +247,12 @@ def _yaml(faults: str, estimator: str = "{type: ekf}") -> str:
      "{type: passthrough}", 10, ["plant.faults[1].type", "EKF estimator"]),
     ("    - {type: motor_gain, factor: 0.5, start_s: 1, wheels: [0]}", "{type: ekf}", 9,
      ["plant.faults[0].wheels[0]"]),
+    ("    - {type: supply_sag, u_max: 2,\n       start_s: 2, end_s: 1}", "{type: ekf}", 10,
+     ["plant.faults[0].end_s: must be > start_s (2 s)"]),
+    ("    - {type: supply_sag, u_max: 2, start_s: 1.0e+300}", "{type: ekf}", 9,
+     ["plant.faults[0].start_s"]),
+    ("    - {type: gyro_bias_step, bias: 0.1, start_s: 1}", "{type: ekf}\nfeedback: truth",
+     9, ["plant.faults[0].type", "feedback: truth"]),
 ])
 def test_yaml_errors_name_the_key_and_line(faults: str, estimator: str, line: int,
                                            words: list[str]) -> None:
@@ -280,14 +309,18 @@ def test_a_dead_motor_costs_tracking_and_the_controller_recovers() -> None:
 
 
 def test_faulted_trial_over_zenoh_equals_in_process(tmp_path: Path) -> None:
-    """Lockstep over Zenoh (node processes) gives the in-process floats for a trial with a
-    motor, a link and a sensor fault: the faults are a function of trial time and of what
+    """Lockstep over Zenoh (node processes) gives the in-process floats for a trial with
+    every fault type (overlapping drop and delay): the faults are a function of trial time and of what
     passes through them, in the twin and the sensor models both runs share."""
     from mwomr_hil.experiment.manager import run_experiment_distributed
     p = tmp_path / "f.yaml"
     p.write_text(_yaml("    - {type: motor_gain, wheels: [2], factor: 0.4, start_s: 0.5, "
                        "end_s: 1.5}\n"
                        "    - {type: command_drop, start_s: 1.0, end_s: 1.3}\n"
+                       "    - {type: command_delay, delay_s: 0.035, start_s: 1.2, end_s: 1.8}\n"
+                       "    - {type: supply_sag, u_max: 1.0, start_s: 0.2, end_s: 0.6}\n"
+                       "    - {type: gyro_bias_step, bias: 0.02, start_s: 0.7}\n"
+                       "    - {type: sensor_blackout, sensor: lidar, start_s: 0.3, end_s: 0.9}\n"
                        "    - {type: encoder_stuck, wheels: [4], start_s: 1.6, end_s: 2.0}")
                  .replace("duration_s: 4", "duration_s: 2.5")
                  + f"robot_id: faults{abs(hash(str(tmp_path))) % 10 ** 6}\n")

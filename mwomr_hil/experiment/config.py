@@ -925,8 +925,8 @@ def _fault_windows(ctx: _Ctx, plant: PlantSpec, doc: dict[str, Any], taken: set[
     from ..plant.faults import SENSOR_TYPES, FaultError, parse_faults
     try:
         faults = parse_faults(plant.faults)
-    except FaultError as exc:
-        ctx.err_at("plant.faults", str(exc))
+    except FaultError as exc:  # what the schema cannot see: end_s <= start_s, huge times
+        ctx.err_at(exc.key, exc.problem)
         return ()
     duration = doc.get("duration_s", TrialSpec.duration_s)
     out = []
@@ -936,13 +936,14 @@ def _fault_windows(ctx: _Ctx, plant: PlantSpec, doc: dict[str, Any], taken: set[
             ctx.err_at(p + ".start_s", f"the fault starts at {_fmt(f.start_ns / 1e9)} s, at or "
                                        f"after the end of the trial (duration_s = "
                                        f"{_fmt(duration)})")
-        if f.end_ns is not None and f.end_ns <= f.start_ns:
-            ctx.err_at(p + ".end_s", f"end_s ({_fmt(f.end_ns / 1e9)}) must be > start_s "
-                                     f"({_fmt(f.start_ns / 1e9)})")
         if f.type in SENSOR_TYPES and estimator_type(dict(doc.get("estimator") or {})) != "ekf":
             ctx.err_at(p + ".type", f"a {f.type} fault acts on the sensor models, which run "
                                     f"with the EKF estimator only: set estimator: {{type: ekf}} "
                                     f"or remove the fault")
+        elif f.type in SENSOR_TYPES and doc.get("feedback", TrialSpec.feedback) == "truth":
+            ctx.err_at(p + ".type", f"a {f.type} fault acts on the sensors, but with feedback: "
+                                    f"truth the controller does not use them: set feedback: "
+                                    f"estimate or remove the fault")
         if plant.type != "twin":
             ctx.err_at(p, "faults are injected by the virtual twin: plant.type must be twin")
         if f.label() not in taken:

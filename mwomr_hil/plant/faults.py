@@ -58,11 +58,18 @@ SCHEMA: dict[str, tuple[tuple[str, ...], dict[str, Any]]] = {
 ACTUATOR_TYPES = ("motor_gain", "supply_sag", "command_drop", "command_delay")
 SENSOR_TYPES = ("encoder_stuck", "sensor_blackout", "gyro_bias_step")
 SENSORS = ("encoders", "imu", "lidar")
+#: latest start_s / end_s accepted [s] (a year: far beyond any trial, and exact in int ns)
+MAX_TIME_S = 3.2e7
 _ZERO4 = (0.0, 0.0, 0.0, 0.0)
 
 
 class FaultError(ValueError):
-    """An invalid fault description (the message names ``plant.faults[i].key``)."""
+    """An invalid fault description: ``key`` is its path (``plant.faults[i].end_s``), the
+    message says what is wrong with it."""
+
+    def __init__(self, key: str, problem: str) -> None:
+        super().__init__(f"{key}: {problem}")
+        self.key, self.problem = key, problem
 
 
 @dataclass(frozen=True)
@@ -88,15 +95,19 @@ class Fault:
 def _num(d: Mapping[str, Any], key: str, where: str, *, gt: float | None = None,
          ge: float | None = None, le: float | None = None) -> float:
     v = d[key]
+    at = f"{where}.{key}"
     if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-        raise FaultError(f"{where}.{key} = {v!r}: expected a number")
-    v = float(v)
+        raise FaultError(at, f"expected a number, got {v!r}")
+    try:
+        v = float(v)
+    except OverflowError:
+        v = math.inf
     if not math.isfinite(v):
-        raise FaultError(f"{where}.{key} = {v!r}: must be finite")
+        raise FaultError(at, f"must be finite, got {d[key]!r}")
     for bound, ok, op in ((gt, v > (gt or 0.0), ">"), (ge, v >= (ge or 0.0), ">="),
                           (le, v <= (le or 0.0), "<=")):
         if bound is not None and not ok:
-            raise FaultError(f"{where}.{key} = {v:g}: must be {op} {bound:g}")
+            raise FaultError(at, f"must be {op} {bound:g}, got {v:g}")
     return v
 
 
@@ -104,32 +115,33 @@ def parse_fault(index: int, raw: Mapping[str, Any], where: str = "plant.faults")
     """One ``plant.faults`` entry -> :class:`Fault` (raises :class:`FaultError`)."""
     at = f"{where}[{index}]"
     if not isinstance(raw, Mapping):
-        raise FaultError(f"{at}: expected a mapping with 'type' and 'start_s', got {raw!r}")
+        raise FaultError(at, f"expected a mapping with 'type' and 'start_s', got {raw!r}")
     kind = raw.get("type")
     if kind not in SCHEMA:
-        raise FaultError(f"{at}.type = {kind!r}: choose one of {', '.join(SCHEMA)}")
+        raise FaultError(f"{at}.type", f"unknown fault type {kind!r}; choose one of "
+                                       f"{', '.join(SCHEMA)}")
     required, optional = SCHEMA[kind]
     known = {"type", "start_s", "end_s", *required, *optional}
     extra = sorted(set(raw) - known)
     if extra:
-        raise FaultError(f"{at}: unknown key(s) {extra} for a {kind} fault; it takes "
-                         f"{sorted(known - {'type'})}")
+        raise FaultError(at, f"unknown key(s) {extra} for a {kind} fault; it takes "
+                             f"{sorted(known - {'type'})}")
     missing = [k for k in ("start_s", *required) if k not in raw]
     if missing:
-        raise FaultError(f"{at}: a {kind} fault needs {missing}")
+        raise FaultError(at, f"a {kind} fault needs {missing}")
     d = {**optional, **raw}
-    start = _num(d, "start_s", at, ge=0.0)
-    end = None if d.get("end_s") is None else _num(d, "end_s", at)
+    start = _num(d, "start_s", at, ge=0.0, le=MAX_TIME_S)
+    end = None if d.get("end_s") is None else _num(d, "end_s", at, le=MAX_TIME_S)
     if end is not None and end <= start:
-        raise FaultError(f"{at}.end_s = {end:g}: must be > start_s = {start:g}")
+        raise FaultError(f"{at}.end_s", f"must be > start_s ({start:g} s), got {end:g}")
     wheels: tuple[int, ...] = ()
     if "wheels" in d:
         w = d["wheels"]
         w = [w] if isinstance(w, int) and not isinstance(w, bool) else list(w)
         if not w or any(isinstance(v, bool) or not isinstance(v, (int, np.integer))
                         or not 1 <= v <= 4 for v in w) or len(set(w)) != len(w):
-            raise FaultError(f"{at}.wheels = {d['wheels']!r}: expected distinct wheel numbers "
-                             f"1..4 (spec section 1)")
+            raise FaultError(f"{at}.wheels", f"expected distinct wheel numbers 1..4 (spec "
+                                             f"section 1), got {d['wheels']!r}")
         wheels = tuple(sorted(int(v) - 1 for v in w))
     value, sensor = 0.0, ""
     if kind == "motor_gain":
@@ -145,7 +157,8 @@ def parse_fault(index: int, raw: Mapping[str, Any], where: str = "plant.faults")
     elif kind == "sensor_blackout":
         sensor = d["sensor"]
         if sensor not in SENSORS:
-            raise FaultError(f"{at}.sensor = {sensor!r}: choose one of {', '.join(SENSORS)}")
+            raise FaultError(f"{at}.sensor", f"unknown sensor {sensor!r}; choose one of "
+                                             f"{', '.join(SENSORS)}")
     return Fault(index, kind, int(round(start * 1e9)),
                  None if end is None else int(round(end * 1e9)), wheels, value, sensor)
 
@@ -156,7 +169,7 @@ def parse_faults(raw: Sequence[Mapping[str, Any]] | None, where: str = "plant.fa
     if raw is None:
         return ()
     if isinstance(raw, (str, bytes, Mapping)) or not isinstance(raw, Sequence):
-        raise FaultError(f"{where}: expected a list of faults, got {raw!r}")
+        raise FaultError(where, f"expected a list of faults, got {raw!r}")
     return tuple(parse_fault(i, f, where) for i, f in enumerate(raw))
 
 
@@ -217,6 +230,7 @@ class ActuatorFaults:
             self.n_lost += 1
             if self._rx_t is None or t_ns - self._rx_t > drop.value * 1e9:
                 self.n_zeroed += 1
+                self._rx = _ZERO4  # the watchdog fired: the board holds 0 V from now on
                 return _ZERO4
             return self._rx
         delay = max((f.value for f in self._delays if f.active(t_ns)), default=0.0)
@@ -280,14 +294,12 @@ class SensorFaults:
 
     def apply(self, sensor: str, sample: Any) -> Any:
         t = int(sample.t_ns)
+        if sensor == "encoders":  # first: a stuck counter stays stuck behind a dead link
+            sample = self._encoders(t, sample)
         for f in self.faults:
             if f.type == "sensor_blackout" and f.sensor == sensor and f.active(t):
                 self.n_dropped[sensor] += 1
-                if sensor == "encoders":  # the counter keeps counting behind a dead link
-                    self._last_true = np.asarray(sample.counts, dtype=np.int64).copy()
                 return None
-        if sensor == "encoders":
-            return self._encoders(t, sample)
         if sensor == "imu":
             bias = sum(f.value for f in self.faults
                        if f.type == "gyro_bias_step" and f.active(t))
@@ -305,7 +317,7 @@ class SensorFaults:
         if stuck and prev is not None:
             for w in set(stuck):
                 self._lost[w] += int(true[w] - prev[w])
-        if not self._lost.any():
+        if not stuck and not self._lost.any():
             return sample
         self.n_altered["encoders"] += 1
         omega = np.array(sample.omega, dtype=float)
