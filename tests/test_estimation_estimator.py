@@ -238,3 +238,46 @@ def test_feedback_from_trial_uses_reference_start() -> None:
     assert fb.name == "estimate (ekf estimator, models sensors)"
     np.testing.assert_allclose(fb.estimator.initial_pose, tr.trajectory.sample(0.0).p)
     assert fb.estimator.cfg.ekf.initial_sigma[0] == 0.03
+
+
+def test_wheel_consistency_gate_drops_a_stuck_wheel() -> None:
+    """Four wheels, three body velocities: r = w1 + w2 - w3 - w4 is orthogonal to the rows
+    of Eq. (1). Hand calculation, CPR 1320 at 100 Hz: one count = q/dt = 2 pi / 1320 / 0.01
+    = 0.476 rad/s, quantisation variance (q/dt)^2 / 6 = 0.0378; per wheel (0.05 + 0.02 |w|)^2
+    = 0.0025 (w = 0) or 0.0169 (w = 4); sigma_r = sqrt(0.0403 + 3 x 0.0547) = 0.452 rad/s, so
+    the 6-sigma gate is 2.71 rad/s. Wheel 1 stuck while the others turn at 4 rad/s
+    (r = -4 rad/s): dropped, counted, the gyro fused alone; wheel 1 at 2 rad/s (r = -2): kept."""
+    c4 = round(4.0 * 0.01 / (2 * math.pi / 1320))  # counts per 10 ms at 4 rad/s: 8.4 -> 8
+    est, _ = fresh()
+    est.on_encoders(10_000_000, [0, 0, 0, 0])
+    assert not est.on_encoders(20_000_000, [0, c4, c4, c4])
+    assert est.counters["encoders.inconsistent"] == 1
+    assert est.on_imu(20_000_000, 0.0)  # held for an odometry partner that never comes
+    est.estimate(20_000_000)  # ... so it goes in alone
+    assert est.ekf.counters["gyro.accepted"] == 1 and est.ekf.counters["odom.accepted"] == 0
+    assert est.on_encoders(30_000_000, [c4 // 2, 2 * c4, 2 * c4, 2 * c4])  # r = -2 rad/s
+    assert est.counters["encoders.inconsistent"] == 1
+    off, _ = fresh(odom={"consistency_gate": 0})  # the gate off: fused as before
+    off.on_encoders(10_000_000, [0, 0, 0, 0])
+    assert off.on_encoders(20_000_000, [0, c4, c4, c4])
+
+
+def test_stuck_encoder_closed_loop_with_and_without_the_gate() -> None:
+    """Wheel 1's encoder stuck for 1 s at 45 s of the lemniscate (wheel 1 turns at ~4 rad/s
+    there; plant.faults encoder_stuck). Measured: without the gate the estimate runs away
+    by 169 mm within the second (the lidar fixes are then gated against the over-confident
+    filter); with it 84 of the 100 samples' odometry is dropped and the error stays at
+    11 mm (gyro, lidar and the velocity states carry the filter). Bounds: 30 mm / 80 mm,
+    between the two with margin; 50 of 100 samples flagged."""
+    fault = ({"type": "encoder_stuck", "wheels": [1], "start_s": 45.0, "end_s": 46.0},)
+    base = lemniscate_trial(46.5)
+    res = {}
+    for gate in (6.0, 0.0):
+        tr = replace(base, plant=replace(base.plant, faults=fault),
+                     estimator={"type": "ekf", "odom": {"consistency_gate": gate}})
+        t, est, truth, fb = closed_loop(tr)
+        d = est_error(est, truth)
+        res[gate] = (float(np.hypot(d[:, 0], d[:, 1])[t >= 44.0].max()),
+                     fb.estimator.health().get("encoders.inconsistent", 0))
+    assert res[6.0][0] < 0.03 and res[6.0][1] >= 50
+    assert res[0.0][0] > 0.08 and res[0.0][1] == 0

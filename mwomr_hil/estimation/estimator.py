@@ -87,12 +87,18 @@ class OdomFusion:
     counts_per_rev: int = 1320  # [counts/rev] if the message does not say
     max_wheel_speed: float = 200.0  # [rad/s] faster = a counter glitch: invalid
     gate_probability: float = 0.99999  # [-] chi-square gate; 1: none
+    #: [sigma] wheel-consistency gate: four wheels measure three body velocities, so
+    #: ``r = w1 + w2 - w3 - w4`` (orthogonal to the three rows of Eq. 1) should be noise; a
+    #: sample with ``|r| > consistency_gate * sigma_r`` (sigma_r from the same per-wheel
+    #: variances as R) has a wheel that slips or an encoder that failed, and its odometry is
+    #: dropped (the gyro is still fused). 0: off
+    consistency_gate: float = 6.0
     #: "midpoint" (stamp the interval-mean velocity at the interval's middle) or "end"
     stamp: str = "midpoint"
 
     def validate(self, where: str) -> list[str]:
         e = _check_fuse(tuple(str(f) for f in self.fuse), ODOM_ROWS, where)
-        for k in ("speed_sigma", "speed_sigma_rel", "max_wheel_speed"):
+        for k in ("speed_sigma", "speed_sigma_rel", "max_wheel_speed", "consistency_gate"):
             if not (math.isfinite(getattr(self, k)) and getattr(self, k) >= 0):
                 e.append(f"{where}.{k}: must be a finite number >= 0")
         if self.counts_per_rev < 1:
@@ -349,6 +355,13 @@ class EkfEstimator:
         if max(abs(v) for v in speed) > cfg.max_wheel_speed:
             return self._bad(src, "implausible_speed")
         var = [quant_var + (cfg.speed_sigma + cfg.speed_sigma_rel * abs(v)) ** 2 for v in speed]
+        g = cfg.consistency_gate
+        if g > 0.0:  # the redundant wheel equation (see OdomFusion.consistency_gate)
+            r = speed[0] + speed[1] - speed[2] - speed[3]
+            if r * r > g * g * (var[0] + var[1] + var[2] + var[3]):
+                self.counters[f"{src}.inconsistent"] += 1
+                self._flush()  # a gyro sample waiting for this period goes in alone
+                return False
         z, R = self._odom_from_speeds(speed, var)
         # built here from validated, finite speeds: R = J diag(var > 0) J^T is positive
         # definite (J has rank 3), so the filter's own input checks can be skipped
