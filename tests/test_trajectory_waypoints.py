@@ -270,6 +270,23 @@ def test_closed_loop_heading_gains_whole_turns():
     (dict(points=[[0, 0], [1, 0]], duration_s=-1), "duration_s", "must be a number > 0"),
     (dict(points=[[0, 0, 0], [1, 0, 1]], duration_s=5, heading={"amplitude": 0.2}),
      "heading", "the points give theta"),
+    # given at all is the error, even the default profile (was accepted: it equals Heading())
+    (dict(points=[[0, 0, 0], [1, 0, 1]], duration_s=5, heading={"offset": 0}),
+     "heading", "the points give theta"),
+    (dict(points=[[0, 0, 0], [1, 0, 1]], duration_s=5, heading={}),
+     "heading", "the points give theta"),
+    # near-duplicates (were accepted: NaN/inf spline coefficients, NaN start pose): a chord
+    # within float rounding (eps = 2.2e-16) of the path length, ...
+    (dict(points=[[0, 0], [1e-300, 0], [1, 0]], duration_s=10), "points[1]",
+     "is only 1e-300 m from points[0], the same point at the 1 m path's float precision"),
+    (dict(points=[[0, 0], [1, 0], [1, 1e-17], [2, 2]], speed_m_s=0.1), "points[2]",
+     "is only 1e-17 m from points[1]"),
+    # ... a loop's last point next to points[0] is named (as for 'repeats points[0]') ...
+    (dict(points=[[0, 0], [1, 0], [1, 1], [1e-300, 0]], duration_s=10, closed=True),
+     "points[3]", "is only 1e-300 m from points[0]"),
+    # ... and, with times_s, a piece so short the spline's moment equations overflow
+    (dict(points=[[0, 0], [1e-300, 0], [1, 0]], times_s=[0, 1e-300, 1]), "times_s[1]",
+     "is only 1e-300 s after times_s[0]: the spline through the points overflows"),
 ])
 def test_invalid_waypoints_raise_naming_the_key(kw, key, match):
     with pytest.raises(TrajectoryError, match=re.escape(match)) as ei:
@@ -277,12 +294,38 @@ def test_invalid_waypoints_raise_naming_the_key(kw, key, match):
     assert ei.value.key == key
 
 
+def test_a_near_duplicate_raises_without_numpy_warnings():
+    # the old code built this spline with only RuntimeWarnings (overflow, invalid value)
+    # and a NaN start pose; now the TrajectoryError is all the caller sees
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(TrajectoryError) as ei:
+            make_trajectory("waypoints", points=[[0, 0], [1e-300, 0], [1, 0]],
+                            times_s=[0, 1e-300, 1])
+    assert ei.value.key == "times_s[1]"
+
+
+def test_short_but_representable_pieces_are_kept():
+    # a chord well above float rounding of the path (1e-12 of 1 m) is a real, if sharp,
+    # spline: finite coefficients, through the points (to 1e-12 as above), at rest at t = 0
+    tr = make_trajectory("waypoints", points=[[0, 0], [1e-12, 0], [1, 0]], duration_s=10)
+    s = tr.spline
+    assert all(np.isfinite(c).all() for c in (s.c0, s.c1, s.c2, s.c3))
+    np.testing.assert_allclose(tr.sample_many(tr.knot_times)[0][:, :2],
+                               [[0, 0], [1e-12, 0], [1, 0]], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(tr.start_pose(), [0.0, 0.0, 0.0])
+
+
 def test_the_trial_description_round_trips():
     # managed nodes rebuild the trial from its JSON and compare digests (nodes/trials.py)
     for name in sorted(CASES):
         t = TrialSpec(name="w", controller=ControllerSpec("csmc"), trajectory=traj(name))
-        back = trial_from_dict(json.loads(json.dumps(trial_to_dict(t))))
+        d = trial_to_dict(t)
+        back = trial_from_dict(json.loads(json.dumps(d)))
         assert back.trajectory == t.trajectory and trial_digest(back) == trial_digest(t)
+        # [x, y, theta] points: no heading given, none written (rebuilding it is no error)
+        assert (d["trajectory"]["heading"] is None) == (len(CASES[name]["points"][0]) == 3)
 
 
 # ----------------------------------------------------------------------------------- config
@@ -333,6 +376,20 @@ def errors_of(trajectory_yaml: str) -> list[str]:
      speed_m_s: 0.1
      heading: {amplitude: 0.3}
      """, "x.yaml:6:12: trajectory.heading: the points give theta"),
+    ("""\
+     type: waypoints
+     points: [[0, 0, 0], [1, 0, 1]]
+     speed_m_s: 0.1
+     heading: {offset: 0}
+     """, "x.yaml:6:12: trajectory.heading: the points give theta"),
+    ("""\
+     type: waypoints
+     points:
+       - [0, 0]
+       - [1.0e-300, 0]
+       - [1, 0]
+     duration_s: 10
+     """, "x.yaml:6:7: trajectory.points[1]: is only 1e-300 m from points[0]"),
     ("""\
      type: waypoints
      points: [[0, 0], [1, 0]]

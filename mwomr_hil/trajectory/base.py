@@ -13,7 +13,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .spline import CubicSpline
+from .spline import CubicSpline, SplineOverflow
 
 
 class RefSample(NamedTuple):
@@ -189,6 +189,13 @@ class TrajectoryError(ValueError):
         super().__init__(f"{key}: {message}" if key else message)
 
 
+def _piece_ends(i: int, n: int) -> tuple[int, int]:
+    """(the point to name, the other) for piece i of n points: piece i runs from points[i] to
+    points[i + 1] (name the later one); a loop's last piece, back to points[0], names
+    points[n - 1] (points[0] is where the loop starts)."""
+    return (i, 0) if i + 1 == n else (i + 1, i)
+
+
 def _wrap(a: np.ndarray) -> np.ndarray:
     """Angle(s) to [-pi, pi)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
@@ -212,11 +219,16 @@ class Waypoints(Trajectory):
     Heading: with [x, y, theta] points, theta is splined through the given angles (with
     ``unwrap_heading``, the default, each step is the shorter turn, in [-pi, pi): 3.1 then
     -3.1 turns by +0.083 rad, not -6.2; the result is continuous, not wrapped; a closed loop
-    may gain a multiple of 2 pi per lap). With [x, y] points, the :class:`Heading` profile;
+    may gain a multiple of 2 pi per lap); ``heading`` is then not given at all (None; any
+    profile, even the default one, is an error). With [x, y] points, the :class:`Heading`
+    profile (the default one when not given);
     its default omega is 2 pi / duration_s for a closed loop and 0 (a constant heading
     ``offset + amplitude sin(phase)``) for an open path.
     """
 
+    #: None: not given (required with [x, y, theta] points; [x, y] points then use the
+    #: default :class:`Heading`, so it is never None for them after construction)
+    heading: Heading | None = None  # type: ignore[assignment]
     points: tuple[tuple[float, ...], ...] = ()  # [m, m(, rad)]
     times_s: tuple[float, ...] | None = None  # [s]
     duration_s: float | None = None  # [s]
@@ -238,7 +250,7 @@ class Waypoints(Trajectory):
         values = pts.copy()
         drift = np.zeros(pts.shape[1])
         if pts.shape[1] == 3:
-            if self.heading != Heading():
+            if self.heading is not None:  # given, even if equal to the default profile
                 raise TrajectoryError("heading", "the points give theta (3 values each): "
                                       "remove heading, or give [x, y] points to use a "
                                       "heading profile")
@@ -249,6 +261,8 @@ class Waypoints(Trajectory):
                     turn = th[-1] + _wrap(np.array(th[0] - th[-1])) - th[0]
                     drift[2] = 2.0 * math.pi * round(float(turn) / (2.0 * math.pi))
             values[:, 2] = th
+        elif self.heading is None:
+            object.__setattr__(self, "heading", Heading())
         object.__setattr__(self, "points", tuple(tuple(float(v) for v in p) for p in pts))
         for name in ("duration_s", "speed_m_s"):
             v = getattr(self, name)
@@ -256,8 +270,11 @@ class Waypoints(Trajectory):
                 object.__setattr__(self, name, float(v))
         if self.times_s is not None:
             object.__setattr__(self, "times_s", tuple(float(v) for v in self.times_s))
-        object.__setattr__(self, "_spline", CubicSpline(knots, values, periodic=self.closed,
-                                                        drift=drift))
+        try:
+            spline = CubicSpline(knots, values, periodic=self.closed, drift=drift)
+        except SplineOverflow as exc:
+            raise self._too_short(exc, pts, chords) from None
+        object.__setattr__(self, "_spline", spline)
 
     @property
     def spline(self) -> CubicSpline:
@@ -337,14 +354,38 @@ class Waypoints(Trajectory):
             raise TrajectoryError(key, f"must be a number > 0, got {getattr(self, key)!r}")
         for i, c in enumerate(chords):
             if c == 0.0:
-                j = (i + 1) % n
+                j, i = _piece_ends(i, n)
                 raise TrajectoryError(f"points[{j}]", f"is at the same (x, y) as "
                                       f"points[{i}]: {key} times the path by its length, "
                                       "so this turn on the spot would take no time; give "
                                       "times_s")
         total = float(chords.sum())
         T = v if key == "duration_s" else total / v
+        for i, c in enumerate(chords):  # a near-duplicate: no time to get there
+            if c <= np.finfo(float).eps * total:
+                j, i = _piece_ends(i, n)
+                raise TrajectoryError(f"points[{j}]", f"is only {c:g} m from points[{i}], "
+                                      f"the same point at the {total:g} m path's float "
+                                      f"precision: {key} would give this piece "
+                                      f"{c / total * T:g} s; remove the point, or give "
+                                      "times_s")
         return np.concatenate([[0.0], np.cumsum(chords)]) * (T / total)
+
+    def _too_short(self, exc: SplineOverflow, pts: np.ndarray,
+                   chords: np.ndarray) -> TrajectoryError:
+        """The error for a spline that overflowed, at its shortest piece (exc.piece)."""
+        i = exc.piece
+        j, k = _piece_ends(i, len(pts))
+        if self.times_s is not None:
+            return TrajectoryError(f"times_s[{i + 1}]", f"is only {exc.h:g} s after "
+                                   f"times_s[{i}]: the spline through the points overflows "
+                                   "(non-finite coefficients); space the times further apart "
+                                   f"or remove points[{j}]")
+        return TrajectoryError(f"points[{j}]", f"is only {chords[i]:g} m from points[{k}] "
+                               f"({exc.h:g} s of the {exc.span:g} s): the spline through "
+                               "the points overflows "
+                               "(non-finite coefficients); remove the point or move it "
+                               "further away")
 
     @property
     def knot_times(self) -> np.ndarray:
@@ -371,7 +412,9 @@ TRAJECTORIES: dict[str, type[Trajectory]] = {
 
 
 def make_trajectory(kind: str, heading: dict[str, Any] | None = None, **kw: Any) -> Trajectory:
-    """Build a trajectory by name; ``heading`` is a dict of :class:`Heading` fields."""
+    """Build a trajectory by name; ``heading`` is a dict of :class:`Heading` fields, None
+    when not given (``{}`` is given: the default profile, an error with [x, y, theta]
+    waypoints)."""
     try:
         cls = TRAJECTORIES[kind]
     except KeyError:
@@ -380,4 +423,6 @@ def make_trajectory(kind: str, heading: dict[str, Any] | None = None, **kw: Any)
     for k in ("start_offset", "center", "start", "velocity", "point"):
         if k in kw and kw[k] is not None:
             kw[k] = tuple(float(v) for v in kw[k])
-    return cls(heading=Heading(**(heading or {})), **kw)
+    if heading is not None:  # absent: the class's default (Waypoints tells them apart)
+        kw["heading"] = Heading(**heading)
+    return cls(**kw)

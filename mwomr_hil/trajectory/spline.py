@@ -20,12 +20,24 @@ The second derivatives ``m_i`` at the knots solve the usual moment equations
 ``h_i = t_{i+1} - t_i`` and ``d_i = (y_{i+1} - y_i) / h_i``; clamped ends replace the first and
 last rows by ``2 h_0 m_0 + h_0 m_1 = 6 d_0`` and ``h_{n-2} m_{n-2} + 2 h_{n-2} m_{n-1} =
 -6 d_{n-2}``; the periodic case closes the rows cyclically. The systems are small (one row per
-waypoint) and solved densely.
+waypoint) and solved densely. A spline whose coefficients come out non-finite (a piece far
+too short for the others) raises :class:`SplineOverflow`.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+
+class SplineOverflow(ValueError):
+    """The spline's coefficients are not finite (a piece far too short for the others, e.g.
+    two points 1e-300 m apart on a 1 m path: the moment equations over- or underflow).
+    ``piece`` is the shortest piece, the likely cause (piece i runs from knot i to i + 1)."""
+
+    def __init__(self, piece: int, h: float, span: float) -> None:
+        self.piece, self.h, self.span = piece, h, span
+        super().__init__(f"the spline's coefficients are not finite: piece {piece} lasts "
+                         f"{h:g} s of {span:g} s, too short for the others")
 
 
 class CubicSpline:
@@ -50,20 +62,24 @@ class CubicSpline:
         self.period = float(t[-1] - t[0]) if periodic else 0.0
         self.drift = (np.zeros(y.shape[1]) if drift is None
                       else np.broadcast_to(np.asarray(drift, dtype=float), (y.shape[1],)).copy())
-        if periodic:
-            ends = np.vstack([y, y[:1] + self.drift])  # y_0 .. y_n
-            m = self._periodic_moments(h, ends)
-            m = np.vstack([m, m[:1]])
-        else:
-            ends = y
-            m = self._clamped_moments(h, ends)
+        ends = np.vstack([y, y[:1] + self.drift]) if periodic else y  # y_0 .. y_n (periodic)
+        with np.errstate(all="ignore"):  # overflow is checked below, not warned about
+            try:
+                m = (self._periodic_moments if periodic else self._clamped_moments)(h, ends)
+            except np.linalg.LinAlgError:  # singular in floating point: as non-finite
+                m = np.full((len(h) if periodic else n, y.shape[1]), np.nan)
+            if periodic:
+                m = np.vstack([m, m[:1]])
+            hh = h[:, None]
+            # power form of piece i about t_i
+            c1 = np.diff(ends, axis=0) / hh - hh * (2.0 * m[:-1] + m[1:]) / 6.0
+            c3 = np.diff(m, axis=0) / (6.0 * hh)
+        if not (np.isfinite(m).all() and np.isfinite(c1).all() and np.isfinite(c3).all()):
+            i = int(np.argmin(h))
+            raise SplineOverflow(i, float(h[i]), float(t[-1] - t[0]))
         self.end = ends
-        hh = h[:, None]
-        # power form of piece i about t_i
         self.c0 = ends[:-1]
-        self.c1 = np.diff(ends, axis=0) / hh - hh * (2.0 * m[:-1] + m[1:]) / 6.0
-        self.c2 = 0.5 * m[:-1]
-        self.c3 = np.diff(m, axis=0) / (6.0 * hh)
+        self.c1, self.c2, self.c3 = c1, 0.5 * m[:-1], c3
 
     @staticmethod
     def _clamped_moments(h: np.ndarray, y: np.ndarray) -> np.ndarray:
