@@ -47,6 +47,9 @@ YAML shape (all keys but ``name``, ``trajectory`` and ``controllers`` optional):
     windows: [{name: steady, start_s: 20, end_s: null}]
     pass: {after_s: 20, maxe: {x: 0.03, y: 0.03, theta: 0.14}, rmse: {x: 0.01}}
     timeouts: {lockstep_s: 2.0, deadman_s: 0.1, startup_s: 20}
+    seeds: [1, 2, 3]                  # repeat every controller once per plant seed: trials
+                                      # csmc-s1, ...; the report adds mean +- std and
+                                      # paired differences (mwomr_hil.experiment.repeats)
     robot_id: mwomr0
 """
 
@@ -774,6 +777,7 @@ TOP = Map({
     "windows": Seq(_WINDOW),
     "pass": _GATES,
     "timeouts": _TIMEOUTS,
+    "seeds": Seq(Num(ge=0, integer=True), min_len=1),
     "robot_id": Str(pattern=r"[A-Za-z0-9_-]+",
                     pattern_doc="a Zenoh key segment: letters, digits, _ and - only"),
 }, required=("name", "trajectory", "controllers"))  # type: ignore[dict-item]
@@ -902,6 +906,14 @@ def _cross_checks(ctx: _Ctx, doc: Any) -> None:
                                        f"the trial (duration_s = {_fmt(duration)})")
         if not gates.get("maxe") and not gates.get("rmse"):
             ctx.err_at("pass", "give at least one bound under 'maxe' or 'rmse'")
+    seeds = doc.get("seeds")
+    if isinstance(seeds, list):
+        first: dict[int, int] = {}
+        for i, v in enumerate(seeds):
+            if _ok(v) and v in first:
+                ctx.err_at(f"seeds[{i}]", f"duplicate seed {v} (also seeds[{first[v]}])")
+            elif _ok(v):
+                first[v] = i
     seen: dict[str, int] = {}
     controllers = doc.get("controllers")
     for i, c in enumerate(controllers if isinstance(controllers, list) else []):
@@ -1015,9 +1027,25 @@ def _build(ctx: _Ctx, doc: dict[str, Any], raw: dict[str, Any]) -> ExperimentSpe
         tname = slug(spec.display)
         all_warnings.extend(w if w.startswith(f"{tname}:") else f"{tname}: {w}"
                             for w in warnings)
-        trials.append(TrialSpec(name=tname, controller=spec, trajectory=trajectory, robot=robot,
-                                plant=plant, windows=windows, gates=gates,
-                                warnings=tuple(warnings), **common))
+        seeds = doc.get("seeds")
+        if not seeds:
+            trials.append(TrialSpec(name=tname, controller=spec, trajectory=trajectory,
+                                    robot=robot, plant=plant, windows=windows, gates=gates,
+                                    warnings=tuple(warnings), **common))
+            continue
+        for seed in seeds:  # one repeat per seed: the plant's seed is the repeat's
+            trials.append(TrialSpec(name=f"{tname}-s{seed}", controller=spec,
+                                    trajectory=trajectory, robot=robot,
+                                    plant=dataclasses.replace(plant, seed=int(seed)),
+                                    windows=windows, gates=gates, warnings=tuple(warnings),
+                                    repeat_group=tname, **common))
+    if doc.get("seeds"):
+        for j, d in enumerate(plant.disturbances):
+            if d.get("type") == "random" and d.get("seed") is not None:
+                all_warnings.append(
+                    f"plant.disturbances[{j}]: this random disturbance has its own seed "
+                    f"({d['seed']}), so it is the same in every repeat of 'seeds'; remove "
+                    f"its 'seed' to derive it from each repeat's seed")
     return ExperimentSpec(name=doc["name"], trials=tuple(trials), source=ctx.source,
                           description=doc.get("description", ""),
                           nodes=doc.get("nodes", "managed"), raw=raw,

@@ -34,6 +34,7 @@ import numpy as np
 
 from .. import __version__
 from .metrics import axis_stats
+from .repeats import repeats_report
 from .result import TrialResult
 from .spec import ExperimentSpec, MetricWindow, TrialSpec
 
@@ -304,7 +305,8 @@ def build_report(exp: ExperimentSpec, trials: Sequence[TrialSpec],
         entry = {
             "name": trial.name,
             "controller": trial.controller.name,
-            "label": trial.controller.display,
+            "label": (trial.controller.display if trial.repeat_group is None
+                      else f"{trial.controller.display} s{trial.plant.seed}"),
             "trajectory": trial.trajectory.kind,
             "trajectory_params": trial.trajectory.describe(),
             "samples": result.samples,
@@ -328,6 +330,8 @@ def build_report(exp: ExperimentSpec, trials: Sequence[TrialSpec],
             "metrics_vs_estimate": axis_stats(result.error("estimate")),
             "hosts": dict(result.meta.get("hosts") or {}),  # issue 6 (nodes: external)
             "faults": [dict(f) for f in trial.plant.faults],  # plant.faults, as configured
+            "repeat_group": trial.repeat_group,  # seeds: the controller this repeat is of
+            "seed": trial.plant.seed,
         }
         entries.append(entry)
     figs: dict[str, Path] = {}
@@ -344,6 +348,7 @@ def build_report(exp: ExperimentSpec, trials: Sequence[TrialSpec],
         "trials": entries,
         "figures": [f for f in _figure_names() if f in figs],
         "warnings": list(exp.warnings),
+        "repeats": repeats_report(entries),  # seeds: statistics over the repeats, else None
     })
     with open(out / "report.json", "w", encoding="utf-8") as fh:
         json.dump(report, fh, indent=2, allow_nan=False)
@@ -469,6 +474,64 @@ def _windows_lines(trials: Sequence[TrialSpec], report: Mapping[str, Any]) -> li
     return lines + _table(header, rows) + [""]
 
 
+def _pm(s: Mapping[str, Any], scale: float, digits: int) -> str:
+    if s.get("mean") is None:
+        return "–"
+    if s.get("std") is None:
+        return f"{s['mean'] * scale:.{digits}f}"
+    return f"{s['mean'] * scale:.{digits}f} ± {s['std'] * scale:.{digits}f}"
+
+
+def _ci(s: Mapping[str, Any], scale: float, digits: int) -> str:
+    ci = s.get("ci95")
+    if not ci:
+        return "–"
+    lo, hi = ci[0] * scale, ci[1] * scale
+    mark = " *" if lo > 0 or hi < 0 else ""
+    return f"[{lo:+.{digits}f}, {hi:+.{digits}f}]{mark}"
+
+
+def _repeats_lines(report: Mapping[str, Any]) -> list[str]:
+    """``seeds:``: mean ± std over the repeats per controller, and the paired differences."""
+    rep = report.get("repeats")
+    if not rep:
+        return []
+    groups = rep["groups"]
+    scale = {a: (1e3 if a != "theta" else 180.0 / math.pi) for a in AXES}
+    dig = {a: (2 if a != "theta" else 3) for a in AXES}
+    lines = ["## Repeats over seeds", "",
+             "Each controller ran once per seed of `seeds:` (the plant's seed: sensor noise, "
+             "random disturbances without their own seed). Mean ± sample standard deviation "
+             "over the seeds (n per row; faulted repeats left out).", ""]
+    header = ["controller", "n"] + [f"{AXIS_TITLE[a]} {k} [{AXIS_UNIT[a]}]"
+                                    for a in AXES for k in ("RMSE", "MAXE")]
+    rows = []
+    for g, st in groups.items():
+        m = st["metrics"]
+        rows.append([g, str(m["x"]["rmse"]["n"])]
+                    + [_pm(m[a][k], scale[a], dig[a]) for a in AXES for k in ("rmse", "maxe")])
+    lines += _table(header, rows)
+    if rep.get("paired"):
+        base = rep["baseline"]
+        lines += ["", f"Paired differences against **{base}** (same seeds): mean of "
+                      f"(controller − {base}) and its 95 % Student-t interval; * the interval "
+                      f"excludes 0. 'smaller': in how many seeds the controller's error was the "
+                      f"smaller.", ""]
+        header = ["controller", "n"] + [f"{AXIS_TITLE[a]} RMSE Δ [{AXIS_UNIT[a]}]"
+                                        for a in AXES] + ["smaller (x, y, θ RMSE)"]
+        rows = []
+        for g, pr in rep["paired"].items():
+            m = pr["metrics"]
+            n = m["x"]["rmse"]["n"]
+            cells = [f"{m[a]['rmse']['mean'] * scale[a]:+.{dig[a]}f} "
+                     f"{_ci(m[a]['rmse'], scale[a], dig[a])}" if m[a]["rmse"]["mean"]
+                     is not None else "–" for a in AXES]
+            wins = ", ".join(f"{m[a]['rmse']['b_smaller']}/{m[a]['rmse']['n']}" for a in AXES)
+            rows.append([g, str(n)] + cells + [wins])
+        lines += _table(header, rows)
+    return lines + [""]
+
+
 def _band_lines(report: Mapping[str, Any]) -> list[str]:
     rows = []
     for t in report["trials"]:
@@ -520,7 +583,11 @@ def _config_lines(exp: ExperimentSpec, trials: Sequence[TrialSpec],
         f"- control rate {t0.control_rate_hz:g} Hz, physics rate {t0.physics_rate_hz:g} Hz, "
         f"duration {t0.duration_s:g} s, mode {t0.mode}, nodes {exp.nodes}",
         f"- controller feedback: {', '.join(feedback)} (requested: {t0.feedback})",
-        f"- plant: {pl.type} (via {pl.via}), u_max {u_max:g} V, seed {pl.seed}",
+        f"- plant: {pl.type} (via {pl.via}), u_max {u_max:g} V, "
+        + (f"seed {pl.seed}" if t0.repeat_group is None else
+           "seeds " + ", ".join(str(t.plant.seed) for t in trials
+                                if t.repeat_group == t0.repeat_group)
+           + " (one repeat of every controller per seed)"),
         f"- true/nominal parameter ratios per wheel: J {_fmt_value(list(pl.J_scale))}, "
         f"b {_fmt_value(list(pl.b_scale))}, Km {_fmt_value(list(pl.Km_scale))}",
         "- disturbance torques [N m] on the wheels (Eq. 10): " + (
@@ -569,13 +636,18 @@ def _controller_lines(report: Mapping[str, Any]) -> list[str]:
              "baselines' λ and K are ours, the paper gives none). Spec section 8 fixes are "
              "off in the paper variant; enabled ones are listed.", ""]
     rows = []
-    for t in report["trials"]:
+    # repeats of one controller (seeds:) share its parameters: one row, named by the group
+    shown = [t for i, t in enumerate(report["trials"]) if not t.get("repeat_group") or
+             t["repeat_group"] not in {u.get("repeat_group") for u in report["trials"][:i]}]
+    name = {id(t): (t["repeat_group"] + " (every seed)" if t.get("repeat_group")
+                    else t["label"]) for t in shown}
+    for t in shown:
         params = ", ".join(f"{k} = {_fmt_value(v)}" for k, v in t["controller_params"].items())
         fixes = ", ".join(t["enabled_fixes"]) or "none (paper variant)"
-        rows.append([t["label"], t["controller"], params, fixes])
+        rows.append([name[id(t)], t["controller"], params, fixes])
     lines += _table(["trial", "controller", "parameters", "spec-8 fixes enabled"], rows)
-    warns = [(t["label"], w.removeprefix(f"{t['controller']}: "))
-             for t in report["trials"] for w in t["warnings"]]
+    warns = [(name[id(t)], w.removeprefix(f"{t['controller']}: "))
+             for t in shown for w in t["warnings"]]
     if warns:
         lines += ["", "Parameter-checker and run warnings:", ""]
         lines += [f"- {label}: {w}" for label, w in warns]
@@ -602,7 +674,8 @@ def render_markdown(exp: ExperimentSpec, trials: Sequence[TrialSpec],
     if paper:
         lines += ["", f"Italic rows: the paper's {paper['title']} (spec section 7). "
                       + PAPER_NOTE]
-    lines += [""] + _band_lines(report)
+    lines += [""] + _repeats_lines(report)
+    lines += _band_lines(report)
     lines += _windows_lines(trials, report)
     lines += _estimation_lines(report)
     lines += _hosts_lines(report)

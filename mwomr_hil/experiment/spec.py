@@ -79,6 +79,9 @@ class TrialSpec:
     robot_id: str = "mwomr0"
     timeouts: dict[str, float] = field(default_factory=dict)  # lockstep_s, deadman_s, startup_s
     warnings: tuple[str, ...] = ()  # parameter-checker warnings for this trial's controller
+    #: with ``seeds:`` in the YAML, the controller's trial name this repeat belongs to (its
+    #: ``plant.seed`` is the repeat's seed); None for a trial that is not repeated
+    repeat_group: str | None = None
 
     @property
     def control_period_ns(self) -> int:
