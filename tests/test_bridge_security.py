@@ -32,7 +32,7 @@ from mwomr_hil.experiment.runner import run_trial_inprocess
 from mwomr_hil.msgs import keys
 from mwomr_hil.nodes.bridge_node import BridgeNode
 from mwomr_hil.nodes.mcu_emulator_node import _bridge_command, bridge_zenoh_options
-from mwomr_hil.nodes.runtime import ZenohOptions
+from mwomr_hil.nodes.runtime import NodeError, ZenohOptions, loopback_mesh
 from mwomr_hil.security.acl import AclPolicy
 from mwomr_hil.security.testing import make_pki
 from nodes_support import robot_id
@@ -70,6 +70,31 @@ def test_the_bridge_child_gets_the_twins_security_options(tmp_path: Path) -> Non
     # without security: no security options, a plain tcp listener (Zenoh's default)
     plain = bridge_zenoh_options(ZenohOptions(connect=("tcp/127.0.0.1:7500",)))
     assert plain.tls_name is None and not plain.acl and plain.listen == ("tcp/[::]:0",)
+
+
+def test_no_endpoint_to_dial_is_an_error_naming_the_options() -> None:
+    """Zenoh's defaults (the twin on an OS-chosen port, no connect): the child could not
+    reach the twin; the error says what to pass (it used to build a child that dialed
+    nothing, with multicast scouting off)."""
+    for opts in (ZenohOptions(), ZenohOptions(listen=("tcp/127.0.0.1:0",))):
+        with pytest.raises(NodeError, match=r"pass --listen ENDPOINT .* or --connect "
+                                            r"ENDPOINT, or a --zenoh-config file"):
+            bridge_zenoh_options(opts)
+
+
+def test_unix_socket_endpoints_are_dialed_as_given(tmp_path: Path) -> None:
+    """A unixsock-stream/ address is a path: no port (one ending ':0' is not an OS-chosen
+    port) and no wildcard host to rewrite (the old parsing dropped the first and rewrote
+    '/0.0.0.0:' inside the second's path)."""
+    odd = (f"unixsock-stream/{tmp_path}/run:0", f"unixsock-stream/{tmp_path}/0.0.0.0:1/t.sock")
+    child = bridge_zenoh_options(ZenohOptions(listen=odd))
+    assert child.connect == odd
+    # the manager's mesh (loopback_mesh with a socket directory): the twin's own socket and
+    # the ones it connects to, as given
+    mesh = loopback_mesh(["manager", "twin", "controller"], socket_dir=str(tmp_path))
+    child = bridge_zenoh_options(mesh["twin"])
+    assert child.connect == (*mesh["twin"].listen, *mesh["twin"].connect)
+    assert all(ep.startswith(f"unixsock-stream/{tmp_path}/") for ep in child.connect)
 
 
 def test_the_bridge_child_of_a_zenoh_config_file(tmp_path: Path) -> None:

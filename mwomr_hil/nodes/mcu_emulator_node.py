@@ -55,7 +55,7 @@ from ..msgs import keys
 from ..msgs.types import NodeStatus
 from .convert import sample_to_message, truth_messages
 from .device_cli import DEVICE_ERRORS, add_device_arguments, device_main
-from .runtime import LOG_INFO, LOG_WARNING, ZenohOptions, now_ns, run_node_process
+from .runtime import LOG_INFO, LOG_WARNING, NodeError, ZenohOptions, now_ns, run_node_process
 from .trial_node import TrialNode
 from .trials import timeout
 
@@ -285,12 +285,23 @@ class McuEmulatorNode(TrialNode):
 
 
 # ------------------------------------------------------------------------------- process
+def _is_path_endpoint(ep: str) -> bool:
+    """``unixsock-stream/PATH`` (or ``unixpipe/PATH``): the address is a file path (which may
+    hold ':' or look like an address), no host and no port."""
+    return ep.partition("/")[0] in ("unixsock-stream", "unixpipe")
+
+
 def _loopback(ep: str) -> str:
-    """An endpoint this host listens on, as a local process dials it."""
+    """An endpoint this host listens on, as a local process dials it (a path as it is)."""
+    if _is_path_endpoint(ep):
+        return ep
     return ep.replace("/0.0.0.0:", "/127.0.0.1:", 1).replace("/[::]:", "/[::1]:", 1)
 
 
-def _port(ep: str) -> str:
+def _port(ep: str) -> str | None:
+    """The port of ``proto/host:port[?metadata][#config]``; None for a path endpoint."""
+    if _is_path_endpoint(ep):
+        return None
     return ep.split("?", 1)[0].split("#", 1)[0].rpartition(":")[2]
 
 
@@ -306,10 +317,20 @@ def bridge_zenoh_options(zopts: ZenohOptions) -> ZenohOptions:
     ``--acl``. The identity is the twin's: the access-control policy gives ``twin`` every key
     the bridge puts (sensors/**, cmd/applied, clock; status, log and sync are open), so the
     plant's host needs no ``bridge`` certificate (that one stays with the robot's bridge).
+
+    Raises NodeError when there is nothing to dial (Zenoh's defaults: no endpoints, this
+    process on an OS-chosen port): the bridge could never reach this process.
     """
     from ..security.zenoh_config import config_endpoints
     _, listen, connect, tls_on = config_endpoints(zopts.to_config())
     dial = [_loopback(ep) for ep in listen if _port(ep) != "0"] + connect
+    if not dial:
+        raise NodeError(
+            "the twin behind the bridge (plant.via: can|serial) starts a bridge process that "
+            "dials this process's endpoints, and there are none to dial (listening on "
+            f"{', '.join(listen) or 'nothing'}: an OS-chosen port); pass --listen ENDPOINT "
+            "(e.g. tcp/127.0.0.1:7447 or unixsock-stream/PATH) or --connect ENDPOINT, or a "
+            "--zenoh-config file that sets them ('mwomr-hil run' does this for its nodes)")
     return ZenohOptions(mode="peer", connect=tuple(dict.fromkeys(dial)),
                         listen=(f"{'tls' if tls_on or zopts.secured else 'tcp'}/[::]:0",),
                         config_file=zopts.config_file, multicast_scouting=False,
@@ -333,10 +354,10 @@ def run(settings: TransportSettings, zopts: ZenohOptions, robot: str, *,
         bridge_trials_args: list[str] | None = None) -> int:
     """Run the emulator; with ``bridge_trials_args`` (``--config F`` / ``--trials-json F``)
     also its own bridge process serving the same trials."""
+    bridge_cmd = (None if bridge_trials_args is None  # its errors before the bus opens
+                  else _bridge_command(settings, zopts, robot, bridge_trials_args))
     backend = open_backend(settings.backend, role=MCU, **settings.backend_kwargs(True))
     try:
-        bridge_cmd = (None if bridge_trials_args is None
-                      else _bridge_command(settings, zopts, robot, bridge_trials_args))
         return run_node_process(lambda s: McuEmulatorNode(
             s, trials or {}, robot, backend=backend, settings=settings, name=name,
             parent_pid=parent_pid, source=source, sample_rate_hz=sample_rate_hz,
