@@ -351,12 +351,14 @@ def _cpu_s(pid: int) -> float:
     return tot / os.sysconf("SC_CLK_TCK")
 
 
-def distributed(exp: Any, trial: TrialSpec, work: Path) -> tuple[Any, dict[str, float], Path]:
-    """Run one trial over Zenoh (three node processes + this process as the manager):
-    (result, CPU [s] per process from 'start' to the end of the recording, MCAP path)."""
+def distributed(exp: Any, trial: TrialSpec, work: Path, compose: tuple[str, ...] = ()
+                ) -> tuple[Any, dict[str, float], Path]:
+    """Run one trial over Zenoh (three node processes, or fewer with ``compose``, + this
+    process as the manager): (result, CPU [s] per process from 'start' to the end of the
+    recording, MCAP path)."""
     exp = dataclasses.replace(exp, trials=(trial,))
     path = work / f"{trial.mode}.mcap"
-    with managed_nodes(exp, trial.robot_id, work / "nodes") as (procs, zmgr):
+    with managed_nodes(exp, trial.robot_id, work / "nodes", compose) as (procs, zmgr):
         with zmgr.open() as session, ManagerNode(session, trial.robot_id) as mgr:
             missing = mgr.wait_alive(NODE_NAMES, 60)
             if missing:
@@ -386,11 +388,11 @@ def distributed(exp: Any, trial: TrialSpec, work: Path) -> tuple[Any, dict[str, 
     return res, cpu, path
 
 
-def lockstep(exp: Any, trial: TrialSpec, work: Path) -> tuple[float, int, dict, dict[str, float],
-                                                              Path]:
+def lockstep(exp: Any, trial: TrialSpec, work: Path, compose: tuple[str, ...] = ()
+             ) -> tuple[float, int, dict, dict[str, float], Path]:
     """(per-step wall [s], steps, latency stats, CPU [s] per process, MCAP path) of one
     lockstep trial over Zenoh."""
-    res, cpu, path = distributed(exp, trial, work)
+    res, cpu, path = distributed(exp, trial, work, compose)
     if res.faulted:
         raise SystemExit(f"lockstep trial faulted: {res.faulted}")
     from mwomr_hil.experiment.recorder import _scan
@@ -407,6 +409,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2, help="alternate baselines / lockstep")
     ap.add_argument("--yaml", default=str(ROOT / "experiments" / "paper_lemniscate.yaml"))
     ap.add_argument("--controller", default="bfanftsmc")
+    ap.add_argument("--compose", action="append", default=[], metavar="A+B",
+                    help="also run the trial with these nodes in one process (e.g. "
+                         "estimator+controller), interleaved with the separate processes")
     args = ap.parse_args()
 
     exp = load_experiment(args.yaml)
@@ -417,13 +422,18 @@ def main() -> None:
     inproc = (time.perf_counter() - t0) / trial.n_steps
     ts = trial.control_period_ns / 1e9
 
-    ring, traffic, steps, cpus, tcpus = [], [], [], [], []
+    ring, traffic, steps, cpus, tcpus, csteps, ccpus = [], [], [], [], [], [], []
     latency: dict = {}
     n = 0
     for _ in range(args.repeats):  # interleaved, so that all see the same machine load
         with tempfile.TemporaryDirectory() as d:
             per_step, n, latency, cpu, path = lockstep(exp, trial, Path(d))
             spec = traffic_spec(path, trial)
+        if args.compose:
+            with tempfile.TemporaryDirectory() as d:
+                c_step, cn, c_lat, c_cpu, _ = lockstep(exp, trial, Path(d), tuple(args.compose))
+            csteps.append(c_step)
+            ccpus.append({k: v / cn for k, v in c_cpu.items()})
         steps.append(per_step)
         cpus.append({k: v / n for k, v in cpu.items()})
         sizes = hop_sizes(spec)
@@ -456,6 +466,13 @@ def main() -> None:
     if latency:
         print(f"  sensors published -> command at the twin: p50 {latency['p50'] / 1e3:.0f} us, "
               f"p99 {latency['p99'] / 1e3:.0f} us")
+    if csteps:
+        cs = statistics.median(csteps)
+        print(f"lockstep step, composed {'; '.join(args.compose)}: {cs * 1e6:7.1f} us  (runs "
+              f"{', '.join(f'{x * 1e6:.0f}' for x in csteps)} us); CPU per step: "
+              f"{cpu_line(ccpus)}")
+        print(f"  real-time factor {ts / cs:6.1f}x; / 3-hop ring {cs / r3:5.2f}x; "
+              f"/ separate processes {cs / step:5.2f}x")
 
 
 if __name__ == "__main__":

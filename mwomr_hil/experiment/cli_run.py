@@ -53,6 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="override duration_s of every trial [s]")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--compose", action="append", default=[], metavar="A+B",
+                   help="managed nodes: run these nodes in one process, on one Zenoh session "
+                        "(e.g. estimator+controller: one hop less per step); repeatable")
     from ..nodes.runtime import add_zenoh_arguments
     add_zenoh_arguments(p)
 
@@ -106,11 +109,13 @@ def run_inprocess(exp: ExperimentSpec, out_dir: Path, jobs: int,
 
 
 def run_distributed(exp: ExperimentSpec, out_dir: Path, jobs: int,
-                    progress: Progress, zenoh: object = None
+                    progress: Progress, zenoh: object = None, compose: Sequence[str] = ()
                     ) -> tuple[list[TrialResult], list[str | None]]:
-    """One process per node over Zenoh, each trial recorded to ``out_dir/<trial>.mcap``."""
+    """One process per node (or per ``compose`` group) over Zenoh, each trial recorded to
+    ``out_dir/<trial>.mcap``."""
     from .manager import run_experiment_distributed
-    return run_experiment_distributed(exp, out_dir, jobs, progress, zenoh=zenoh)  # type: ignore[arg-type]
+    return run_experiment_distributed(exp, out_dir, jobs, progress, zenoh=zenoh,  # type: ignore[arg-type]
+                                      compose=compose)
 
 
 BACKENDS: dict[str, Backend] = {"inprocess": run_inprocess, "distributed": run_distributed}
@@ -165,6 +170,10 @@ def main(args: argparse.Namespace) -> int:
         print(f"mwomr-hil run: --out {out}: cannot create the output directory "
               f"({exc.strerror or exc}); give a writable directory path", file=sys.stderr)
         return 2
+    if args.compose and args.inprocess:
+        print("mwomr-hil run: --compose applies to the node processes, not to --inprocess",
+              file=sys.stderr)
+        return 2
     backend = BACKENDS["inprocess" if args.inprocess else "distributed"]
     if not args.inprocess:
         import functools
@@ -173,7 +182,7 @@ def main(args: argparse.Namespace) -> int:
         try:
             zopts = ZenohOptions.from_args(args)
             zopts.to_config()  # bad endpoints, certificates or files: exit 2 before any trial
-            backend = functools.partial(backend, zenoh=zopts)
+            backend = functools.partial(backend, zenoh=zopts, compose=tuple(args.compose))
         except NodeError as exc:
             print(f"mwomr-hil run: {exc}", file=sys.stderr)
             return 2

@@ -117,16 +117,49 @@ class ManagerNode(Node):
 
 
 # --------------------------------------------------------------------------- child processes
+def process_groups(compose: Sequence[str] = ()) -> list[tuple[str, ...]]:
+    """The node processes of a managed run: ``compose`` entries like ``estimator+controller``
+    put those nodes in one process (:func:`mwomr_hil.nodes.runtime.run_nodes_process`); every
+    other node of :data:`NODE_NAMES` gets its own. Raises ManagerError on a bad entry."""
+    from ..nodes.cli_node import parse_node_names
+    groups: list[tuple[str, ...]] = []
+    taken: set[str] = set()
+    for c in compose:
+        try:
+            names = parse_node_names(c)
+        except NodeError as exc:
+            raise ManagerError(f"--compose {c}: {exc}") from None
+        if len(names) < 2:
+            raise ManagerError(f"--compose {c}: name two or more nodes joined with '+'")
+        if taken & set(names):
+            raise ManagerError(f"--compose {c}: {', '.join(sorted(taken & set(names)))} "
+                               f"already composed in another process")
+        taken |= set(names)
+        groups.append(names)
+    return [*groups, *((n,) for n in NODE_NAMES if n not in taken)]
+
+
+def process_name(group: Sequence[str]) -> str:
+    return "+".join(group)
+
+
 class NodeProcesses:
-    """The node processes of one robot, started and always stopped by the manager."""
+    """The node processes of one robot, started and always stopped by the manager.
+
+    ``groups``: which nodes share a process (:func:`process_groups`; default one process per
+    node). ``mesh`` is keyed by process name (``estimator+controller``); :meth:`exited` and
+    :meth:`tail` take node names."""
 
     def __init__(self, robot: str, trials_file: Path, mesh: dict[str, ZenohOptions],
-                 log_dir: Path, python: str | None = None) -> None:
+                 log_dir: Path, python: str | None = None,
+                 groups: Sequence[tuple[str, ...]] | None = None) -> None:
         self.robot = robot
         self.trials_file = trials_file
         self.mesh = mesh
         self.log_dir = log_dir
         self.python = python or sys.executable
+        self.groups = [tuple(g) for g in (groups or process_groups())]
+        self._proc_of = {n: process_name(g) for g in self.groups for n in g}
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self._logs: dict[str, TextIO] = {}
 
@@ -141,7 +174,7 @@ class NodeProcesses:
     def start(self) -> "NodeProcesses":
         self.log_dir.mkdir(parents=True, exist_ok=True)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        for name in NODE_NAMES:
+        for name in (process_name(g) for g in self.groups):
             log = open(self.log_path(name), "w")
             self._logs[name] = log
             self.procs[name] = subprocess.Popen(
@@ -150,12 +183,15 @@ class NodeProcesses:
         return self
 
     def exited(self) -> dict[str, int]:
-        """Children that have exited -> exit status."""
-        return {n: rc for n, p in self.procs.items() if (rc := p.poll()) is not None}
+        """Nodes whose process has exited -> its exit status."""
+        return {n: rc for n, pname in self._proc_of.items()
+                if (p := self.procs.get(pname)) is not None and (rc := p.poll()) is not None}
 
     def tail(self, name: str, lines: int = 5) -> str:
+        """The last lines of the log of node ``name``'s process."""
         try:
-            text = self.log_path(name).read_text(errors="replace").strip().splitlines()
+            text = self.log_path(self._proc_of.get(name, name)).read_text(
+                errors="replace").strip().splitlines()
         except OSError:
             return ""
         return " | ".join(text[-lines:])
@@ -469,7 +505,7 @@ def _safe(name: str) -> str:
 def run_experiment_distributed(exp: ExperimentSpec, out_dir: str | os.PathLike[str],
                                jobs: int = 1, progress: Progress | None = None, *,
                                zenoh: ZenohOptions | None = None, nodes: str | None = None,
-                               progress_bar: bool | None = None
+                               progress_bar: bool | None = None, compose: Sequence[str] = ()
                                ) -> tuple[list[TrialResult], list[str | None]]:
     """Run every trial of ``exp`` over Zenoh, one MCAP file per trial in ``out_dir``.
 
@@ -491,6 +527,9 @@ def run_experiment_distributed(exp: ExperimentSpec, out_dir: str | os.PathLike[s
         Override ``exp.nodes``.
     progress_bar
         Show a progress bar on stderr (default: when stderr is a terminal).
+    compose
+        Managed nodes only: nodes that share one process, e.g. ``["estimator+controller"]``
+        (one Zenoh session; what one publishes reaches the other by local delivery).
 
     Returns
     -------
@@ -514,12 +553,22 @@ def run_experiment_distributed(exp: ExperimentSpec, out_dir: str | os.PathLike[s
                 f"--mode router with --acl and identity {user.tls_name!r}: the nodes accept "
                 "what a router forwards only from a forwarder identity, so this session needs "
                 f"--tls-name {FORWARDERS[0]} (docs/deployment.md, layout 3)")
+    groups = process_groups(compose)
+    if compose and mode != "managed":
+        raise ManagerError("--compose: the manager composes only the nodes it starts "
+                           "(nodes: managed); start composed external nodes yourself with "
+                           "`mwomr-hil node estimator+controller ...`")
+    if compose and user.secured:
+        raise ManagerError("--compose with TLS: each process has one identity, and the access "
+                           "control gives the estimator and the controller different keys; run "
+                           "them as separate processes")
     done = 0
     interrupted = False
     with _sigterm_as_interrupt():
         for robot, idxs in _groups(trials):
             done, interrupted = _run_group(exp, trials, robot, idxs, out, user, mode, bar,
-                                           progress, results, paths, done, interrupted)
+                                           progress, results, paths, done, interrupted,
+                                           groups)
     return [r for r in results if r is not None], paths
 
 
@@ -557,15 +606,17 @@ def _wait_alive(mgr: "ManagerNode", procs: "NodeProcesses | None",
 def _run_group(exp: ExperimentSpec, trials: list[TrialSpec], robot: str, idxs: list[int],
                out: Path, user: ZenohOptions, mode: str, bar: ProgressBar,
                progress: Progress | None, results: list[TrialResult | None],
-               paths: list[str | None], done: int, interrupted: bool) -> tuple[int, bool]:
+               paths: list[str | None], done: int, interrupted: bool,
+               groups: Sequence[tuple[str, ...]] | None = None) -> tuple[int, bool]:
     """The trials of one robot id, with its node processes; returns (done, interrupted)."""
+    groups = list(groups or process_groups())
     from .runner import faulted_result
     startup = max(timeout(trials[i], "startup_s") for i in idxs)
     with contextlib.ExitStack() as stack:
         procs: NodeProcesses | None = None
         if mode == "managed":  # Unix sockets: no port to race for (TLS: TCP ports)
             sockets = None if user.secured else stack.enter_context(unix_socket_dir())
-            mesh = loopback_mesh(["manager", *NODE_NAMES], socket_dir=sockets)
+            mesh = loopback_mesh(["manager", *map(process_name, groups)], socket_dir=sockets)
             if user.secured:
                 mesh = _secure_mesh(mesh, user)
             tfile = out / "logs" / f"{_safe(robot)}-trials.json"
@@ -578,7 +629,8 @@ def _run_group(exp: ExperimentSpec, trials: list[TrialSpec], robot: str, idxs: l
                                  connect=tuple(user.connect),
                                  multicast_scouting=False, tls_dir=user.tls_dir,
                                  tls_name=user.tls_name, mtls=user.mtls, acl=user.acl)
-            procs = stack.enter_context(NodeProcesses(robot, tfile, mesh, out / "logs"))
+            procs = stack.enter_context(NodeProcesses(robot, tfile, mesh, out / "logs",
+                                                      groups=groups))
         else:
             zopts = user
         session = stack.enter_context(zopts.open())
@@ -669,20 +721,22 @@ def _secure_mesh(mesh: dict[str, ZenohOptions], user: ZenohOptions
 
 
 @contextlib.contextmanager
-def managed_nodes(exp: ExperimentSpec, robot: str, work_dir: Path) -> Iterator[
-        tuple[NodeProcesses, ZenohOptions]]:
+def managed_nodes(exp: ExperimentSpec, robot: str, work_dir: Path,
+                  compose: Sequence[str] = ()) -> Iterator[tuple[NodeProcesses, ZenohOptions]]:
     """Start the node processes for ``robot`` (tests, benches); yields them and the Zenoh
     options to join their mesh (Unix sockets in a directory removed at the end)."""
+    groups = process_groups(compose)
     tfile = work_dir / f"{_safe(robot)}-trials.json"
     work_dir.mkdir(parents=True, exist_ok=True)
     tfile.write_text(json.dumps([trial_to_dict(t) for t in exp.trials if t.robot_id == robot],
                                 default=repr))
     with unix_socket_dir() as sockets:
-        mesh = loopback_mesh(["manager", *NODE_NAMES], socket_dir=sockets)
-        with NodeProcesses(robot, tfile, mesh, work_dir) as procs:
+        mesh = loopback_mesh(["manager", *map(process_name, groups)], socket_dir=sockets)
+        with NodeProcesses(robot, tfile, mesh, work_dir, groups=groups) as procs:
             yield procs, mesh["manager"]
 
 
 __all__ = ["ManagerError", "ManagerNode", "NodeProcesses", "ProgressBar", "check_versions",
+           "process_groups",
            "managed_nodes", "measure_hosts", "realtime_epoch", "run_experiment_distributed",
            "run_trial_distributed", "NodeError"]

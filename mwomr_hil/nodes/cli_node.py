@@ -1,5 +1,5 @@
 """``mwomr-hil node {twin,estimator,controller} --config EXP.yaml [--trial NAME]``: one node
-process. It serves the trials of the config on the manager's ``trial/control`` commands and runs
+process (``estimator+controller``: both in one process, on one Zenoh session). It serves the trials of the config on the manager's ``trial/control`` commands and runs
 until SIGINT/SIGTERM (exit 0). Exit 2: bad config or options.
 """
 
@@ -10,7 +10,7 @@ import sys
 from typing import Any
 
 from .runtime import NodeError, ZenohOptions, add_zenoh_arguments, configure_logging, \
-    run_node_process
+    run_nodes_process
 
 #: node name -> "module:Class" (imported only when asked for)
 NODES: dict[str, str] = {
@@ -36,9 +36,36 @@ def node_class(name: str) -> Any:
     return getattr(importlib.import_module(module), cls)
 
 
+def parse_node_names(text: str) -> tuple[str, ...]:
+    """``estimator+controller`` -> ('estimator', 'controller'): nodes composed in one process
+    (trial nodes only, each at most once); a single name is a one-node process."""
+    names = tuple(text.split("+"))
+    if len(names) == 1:
+        if text in NODES or text in DEVICE_NODES:
+            return names
+        raise NodeError(f"unknown node {text!r}; choose one of "
+                        f"{', '.join(sorted({*NODES, *DEVICE_NODES}))}, or join trial nodes "
+                        f"with '+' to run them in one process (e.g. estimator+controller)")
+    bad = [n for n in names if n not in NODES]
+    if bad or len(set(names)) != len(names):
+        raise NodeError(f"cannot compose {text!r}: only the trial nodes {', '.join(NODES)} "
+                        f"can share a process, each once")
+    return names
+
+
+def _node_name(text: str) -> str:
+    try:
+        parse_node_names(text)
+    except NodeError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("name", choices=sorted({*NODES, *DEVICE_NODES}),
-                        help="which node to run")
+    parser.add_argument("name", type=_node_name, metavar="NAME",
+                        help="which node to run: " + ", ".join(sorted({*NODES, *DEVICE_NODES}))
+                        + "; or trial nodes joined with '+' (e.g. estimator+controller) to "
+                          "run them in one process on one Zenoh session")
     src = parser.add_mutually_exclusive_group(required=False)  # required for NODES (main)
     src.add_argument("--config", metavar="EXP.yaml",
                      help="experiment YAML (the same file the manager runs)")
@@ -67,8 +94,9 @@ def main(args: argparse.Namespace) -> int:
         return 2
     configure_logging(getattr(args, "verbose", False))
     source = args.config or args.trials_json
+    names = parse_node_names(args.name)
     try:
-        cls = node_class(args.name)
+        classes = [node_class(n) for n in names]
         zopts = ZenohOptions.from_args(args)
         if args.config:
             _, trials, robot = load_trials(args.config, args.trial, args.robot)
@@ -77,19 +105,24 @@ def main(args: argparse.Namespace) -> int:
     except (NodeError, ValueError, OSError) as exc:  # ConfigError is a ValueError
         print(f"mwomr-hil node {args.name}: {exc}", file=sys.stderr)
         return 2
-    if args.name == "twin":  # plant.via can/serial: the twin runs behind the bridge (issue 5)
+    if "twin" in names:  # plant.via can/serial: the twin runs behind the bridge (issue 5)
         from ..bridge.settings import SettingsError, plant_settings
         try:
             behind_bridge = plant_settings(trials) is not None
         except SettingsError as exc:
             print(f"mwomr-hil node twin: {exc}", file=sys.stderr)
             return 2
+        if behind_bridge and len(names) > 1:
+            print(f"mwomr-hil node {args.name}: the twin behind the bridge (plant.via) runs "
+                  f"in its own process; start it alone", file=sys.stderr)
+            return 2
         if behind_bridge:
             from .mcu_emulator_node import run_as_twin
             return run_as_twin(args, trials, robot, str(source))
     try:
-        return run_node_process(lambda s: cls(s, trials, robot, source=str(source),
-                                              parent_pid=args.parent_pid), zopts)
+        return run_nodes_process([
+            (lambda s, c=c: c(s, trials, robot, source=str(source), parent_pid=args.parent_pid))
+            for c in classes], zopts)
     except NodeError as exc:
         print(f"mwomr-hil node {args.name}: {exc}", file=sys.stderr)
         return 2

@@ -615,17 +615,48 @@ def run_node_process(make: Callable[[zenoh.Session], Node], zopts: ZenohOptions,
     The session is closed in every case (zenoh-python hangs at exit otherwise,
     architecture.md section 9).
     """
-    with zopts.open() as session:
-        node = make(session)
+    return run_nodes_process([make], zopts, install_signals)
+
+
+def run_nodes_process(makers: Sequence[Callable[[zenoh.Session], Node]], zopts: ZenohOptions,
+                      install_signals: bool = True) -> int:
+    """Several nodes in this process on one Zenoh session (composition, as a ROS 2 component
+    container does): each keeps its own subscriptions, liveliness token, health and dispatch
+    lock, and runs its own node thread; what one publishes reaches another through the
+    session's local delivery (a few microseconds here, against ~0.1 ms for a hop between
+    processes). SIGINT/SIGTERM, or any node stopping, stops all; returns the largest exit
+    status."""
+    with zopts.open() as session, contextlib.ExitStack() as stack:
+        nodes = [stack.enter_context(make(session)) for make in makers]
         previous: dict[int, Any] = {}
         if install_signals:
             def on_signal(signum: int, frame: FrameType | None) -> None:
-                node.request_stop()
+                for n in nodes:
+                    n.request_stop()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 previous[sig] = signal.signal(sig, on_signal)
         try:
-            with node:
-                return node.run()
+            if len(nodes) == 1:
+                return nodes[0].run()
+            codes = [0] * len(nodes)
+
+            def body(i: int) -> None:
+                try:
+                    codes[i] = nodes[i].run()
+                except BaseException:
+                    codes[i] = 1
+                    raise
+                finally:  # one node ending ends the process: stop the others too
+                    for n in nodes:
+                        n.request_stop()
+            threads = [threading.Thread(target=body, args=(i,), name=f"node-{n.name}",
+                                        daemon=True) for i, n in enumerate(nodes)]
+            for t in threads:
+                t.start()
+            for t in threads:  # join with a timeout: the main thread must see signals
+                while t.is_alive():
+                    t.join(0.2)
+            return max(codes)
         finally:
             for sig, h in previous.items():
                 signal.signal(sig, h)
