@@ -16,7 +16,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("mwomr_hil.experiment.cli_run", "run an experiment YAML, write report + MCAP"),
     "report": ("mwomr_hil.experiment.cli_report", "regenerate a report from MCAP file(s)"),
     "node": ("mwomr_hil.nodes.cli_node", "run one node process (twin, estimator, controller, "
-                                         "bridge, mcu-emulator)"),
+                                         "bridge, mcu-emulator, lidar; estimator+controller: "
+                                         "two in one process)"),
     "check": ("mwomr_hil.experiment.cli_check", "validate an experiment YAML and its parameters"),
     "certs": ("mwomr_hil.security.cli_certs", "create a lab CA and per-host TLS certificates"),
 }

@@ -290,3 +290,16 @@ def test_check_command_exits_2_with_the_lines(tmp_path: Path) -> None:
     assert f"{bad}:10:3: estimator.gain: unknown key; the passthrough estimator takes no " \
            f"options" in p.stderr
     assert f"{bad}: INVALID (2 problems)" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_timeouts_stall_s_is_settable() -> None:
+    """docs/architecture.md: a trial faults when nothing progresses for timeouts.stall_s
+    (default 10 s, nodes.trials.TIMEOUTS); the YAML accepts it and the manager reads it."""
+    from mwomr_hil.experiment.config import parse_experiment
+    from mwomr_hil.nodes.trials import timeout
+    y = ("name: st\ntrajectory: {type: circle, radius_m: 0.5, period_s: 20}\n"
+         "controllers: [csmc]\nduration_s: 2\ntimeouts: {stall_s: 3}\n")
+    (t,) = parse_experiment(y, "st.yaml").trials
+    assert timeout(t, "stall_s") == 3.0
+    (t,) = parse_experiment(y.replace("timeouts: {stall_s: 3}\n", ""), "st.yaml").trials
+    assert timeout(t, "stall_s") == 10.0

@@ -245,10 +245,10 @@ def test_wheel_consistency_gate_drops_a_stuck_wheel() -> None:
     of Eq. (1). Hand calculation, CPR 1320 at 100 Hz: one count = q/dt = 2 pi / 1320 / 0.01
     = 0.476 rad/s, quantisation variance (q/dt)^2 / 6 = 0.0378; per wheel (0.05 + 0.02 |w|)^2
     = 0.0025 (w = 0) or 0.0169 (w = 4); sigma_r = sqrt(0.0403 + 3 x 0.0547) = 0.452 rad/s, so
-    the 6-sigma gate is 2.71 rad/s. Wheel 1 stuck while the others turn at 4 rad/s
+    a 6-sigma gate (consistency_gate: 6; the default 0 is off) is 2.71 rad/s. Wheel 1 stuck while the others turn at 4 rad/s
     (r = -4 rad/s): dropped, counted, the gyro fused alone; wheel 1 at 2 rad/s (r = -2): kept."""
     c4 = round(4.0 * 0.01 / (2 * math.pi / 1320))  # counts per 10 ms at 4 rad/s: 8.4 -> 8
-    est, _ = fresh()
+    est, _ = fresh(odom={"consistency_gate": 6.0})
     est.on_encoders(10_000_000, [0, 0, 0, 0])
     assert not est.on_encoders(20_000_000, [0, c4, c4, c4])
     assert est.counters["encoders.inconsistent"] == 1
@@ -257,7 +257,7 @@ def test_wheel_consistency_gate_drops_a_stuck_wheel() -> None:
     assert est.ekf.counters["gyro.accepted"] == 1 and est.ekf.counters["odom.accepted"] == 0
     assert est.on_encoders(30_000_000, [c4 // 2, 2 * c4, 2 * c4, 2 * c4])  # r = -2 rad/s
     assert est.counters["encoders.inconsistent"] == 1
-    off, _ = fresh(odom={"consistency_gate": 0})  # the gate off: fused as before
+    off, _ = fresh()  # the default: the gate off, fused as before
     off.on_encoders(10_000_000, [0, 0, 0, 0])
     assert off.on_encoders(20_000_000, [0, c4, c4, c4])
 

@@ -269,7 +269,7 @@ def add_transport_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--profile", default=None, metavar="NAME|FILE",
                    help="driver profile (drivers/profiles/NAME.yaml; default paper_robot)")
     g.add_argument("--deadman-ms", type=float, default=None,
-                   help="bridge: zero the motors when commands stop for this long (100)")
+                   help="bridge: zero the motors when commands stop for this long (80)")
     g.add_argument("--watchdog-ms", type=float, default=None,
                    help="mcu-emulator: its own command watchdog (200)")
     g.add_argument("--stamps", choices=("host", "mcu"), default=None,

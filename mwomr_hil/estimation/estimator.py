@@ -91,8 +91,11 @@ class OdomFusion:
     #: ``r = w1 + w2 - w3 - w4`` (orthogonal to the three rows of Eq. 1) should be noise; a
     #: sample with ``|r| > consistency_gate * sigma_r`` (sigma_r from the same per-wheel
     #: variances as R) has a wheel that slips or an encoder that failed, and its odometry is
-    #: dropped (the gyro is still fused). 0: off
-    consistency_gate: float = 6.0
+    #: dropped (the gyro is still fused). 0 (the default): off. Off by default because the
+    #: twin integrates the four wheel speeds independently (spec Eq. 7 is a pseudo-inverse),
+    #: so saturation or large per-wheel disturbances make r large with correct encoders
+    #: (Case 2 of the paper trips a 6-sigma gate); on a real base r means slip: use ~6 there
+    consistency_gate: float = 0.0
     #: "midpoint" (stamp the interval-mean velocity at the interval's middle) or "end"
     stamp: str = "midpoint"
 

@@ -41,12 +41,14 @@ YAML shape (all keys but ``name``, ``trajectory`` and ``controllers`` optional):
     feedback: estimate                # or truth
     plant: {type: twin, via: direct, mismatch: {J_scale: 1.1, b_scale: [1, 1.1, 0.9, 1],
             Km_scale: 0.95}, disturbances: [{type: sinusoid, amplitude: 0.02,
-            frequency_hz: 0.5}], u_max: 7, seed: 1, initial_omega: 0, sensors: {}, bridge: {}}
+            frequency_hz: 0.5}], u_max: 7, seed: 1, initial_omega: 0, sensors: {}, bridge: {},
+            faults: [{type: motor_gain, wheels: [2], factor: 0.3, start_s: 20, end_s: 25}]}
+                                      # faults: docs/faults.md
     estimator: {}                     # type: a name in the estimator registry (default ekf),
                                       # other keys checked by that estimator
     windows: [{name: steady, start_s: 20, end_s: null}]
     pass: {after_s: 20, maxe: {x: 0.03, y: 0.03, theta: 0.14}, rmse: {x: 0.01}}
-    timeouts: {lockstep_s: 2.0, deadman_s: 0.1, startup_s: 20}
+    timeouts: {lockstep_s: 2.0, deadman_s: 0.1, startup_s: 20, stall_s: 10}
     seeds: [1, 2, 3]                  # repeat every controller once per plant seed: trials
                                       # csmc-s1, ...; the report adds mean +- std and
                                       # paired differences (mwomr_hil.experiment.repeats)
@@ -626,7 +628,8 @@ _GATES = Map({"after_s": Num(ge=0, unit="s"), "maxe": _AXIS_BOUNDS, "rmse": _AXI
 _WINDOW = Map({"name": Str(pattern=r"[A-Za-z0-9_.-]+", pattern_doc="use letters, digits, _ . -"),
                "start_s": Num(ge=0, unit="s"), "end_s": Num(gt=0, nullable=True, unit="s")},
               required=("name",))
-_TIMEOUTS = Map({"lockstep_s": _POS("s"), "deadman_s": _POS("s"), "startup_s": _POS("s")})
+_TIMEOUTS = Map({"lockstep_s": _POS("s"), "deadman_s": _POS("s"), "startup_s": _POS("s"),
+                 "stall_s": _POS("s")})
 _NAME = dict(pattern=r"[A-Za-z0-9][A-Za-z0-9_.+-]*",
              pattern_doc="start with a letter or digit; use letters, digits, _ . + -")
 
