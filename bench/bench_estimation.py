@@ -145,7 +145,8 @@ robot_id: bench{kind}{pid}
 """
 
 
-def distributed_step_us(kind: str, duration: float, tmp: str) -> float:
+def distributed_step_us(kind: str, duration: float, tmp: str,
+                        compose: tuple[str, ...] = ()) -> float:
     """Mean wall interval [us] between the ``clock`` messages of a lockstep run (as the
     recorder received them)."""
     import os
@@ -162,7 +163,8 @@ def distributed_step_us(kind: str, duration: float, tmp: str) -> float:
     path.write_text(DIST_YAML.format(kind=kind, duration=duration, feedback=fb, estimator=est,
                                      pid=os.getpid()))
     exp = load_experiment(path)
-    (res,), (mcap,) = run_experiment_distributed(exp, Path(tmp) / kind, progress_bar=False)
+    (res,), (mcap,) = run_experiment_distributed(exp, Path(tmp) / kind, progress_bar=False,
+                                                 compose=compose)
     assert res.faulted is None, res.faulted
     msgs = _scan(Path(mcap))[0]
     clock = [lt for k, v in msgs.items() if k.endswith("/clock") for lt, _ in v]
@@ -178,6 +180,9 @@ def main() -> int:
                     help="also measure the lockstep step over Zenoh (node processes)")
     ap.add_argument("--dist-duration", type=float, default=20.0,
                     help="trial length of each distributed run [s]")
+    ap.add_argument("--compose", action="append", default=[], metavar="A+B",
+                    help="distributed runs with these nodes in one process "
+                         "(e.g. estimator+controller)")
     args = ap.parse_args()
     tr = trial(args.duration)
     n = tr.n_steps
@@ -245,11 +250,12 @@ def main() -> int:
             dsteps: dict[str, list[float]] = {"truth": [], "passthrough": [], "ekf": []}
             for _ in range(args.repeats):  # interleaved, so machine load hits all alike
                 for kind in dsteps:
-                    dsteps[kind].append(distributed_step_us(kind, args.dist_duration, tmp))
+                    dsteps[kind].append(distributed_step_us(kind, args.dist_duration, tmp,
+                                                            tuple(args.compose)))
         med = {k: statistics.median(v) for k, v in dsteps.items()}
         low = {k: min(v) for k, v in dsteps.items()}
         allruns = ", ".join(f"{k} " + "/".join(f"{x:.0f}" for x in v) for k, v in dsteps.items())
-        print(f"distributed lockstep step over Zenoh (mean clock interval, "
+        print(f"distributed lockstep step over Zenoh{' (composed: ' + ', '.join(args.compose) + ')' if args.compose else ''} (mean clock interval, "
               f"{args.dist_duration:g} s trial, {args.repeats} interleaved runs each; "
               f"runs [us]: {allruns})")
         for k, what in (("truth", "feedback truth (pass-through node idle)"),
