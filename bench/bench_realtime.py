@@ -52,6 +52,8 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=60.0, help="trial length [s]")
     ap.add_argument("--rounds", type=int, default=5000, help="baseline pings")
     ap.add_argument("--yaml", default=str(ROOT / "experiments" / "paper_lemniscate.yaml"))
+    ap.add_argument("--compose", action="append", default=[], metavar="A+B",
+                    help="run these nodes in one process (e.g. estimator+controller)")
     args = ap.parse_args()
 
     period = 1.0 / args.rate
@@ -62,7 +64,7 @@ def main() -> None:
                                 robot_id="benchrealtime")
     exp = dataclasses.replace(exp, trials=(trial,))
     with tempfile.TemporaryDirectory() as d:
-        res, cpu, path = distributed(exp, trial, Path(d))
+        res, cpu, path = distributed(exp, trial, Path(d), tuple(args.compose))
         meta, _ = read_trial(path)
         applied = decode_channel(path, keys.APPLIED)
         counts = meta["counts"]
@@ -74,7 +76,9 @@ def main() -> None:
 
     lat = [a.cmd_latency_ns / 1e6 for a in applied if a.cmd_latency_ns >= 0]
     steps = len(applied)
-    print(f"real time at {args.rate:g} Hz for {args.duration:g} s: {steps} twin steps, "
+    print(f"real time at {args.rate:g} Hz for {args.duration:g} s"
+          f"{' (composed: ' + ', '.join(args.compose) + ')' if args.compose else ''}: "
+          f"{steps} twin steps, "
           f"{res.samples} controller samples, faulted: {res.faulted}")
     print(f"bare 3-hop ring paced at {args.rate:g} Hz: p50 {statistics.median(base) * 1e3:.3f} ms,"
           f" p99 {pct(base, 0.99) * 1e3:.3f} ms")
