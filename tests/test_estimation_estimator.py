@@ -244,22 +244,43 @@ def test_wheel_consistency_gate_drops_a_stuck_wheel() -> None:
     """Four wheels, three body velocities: r = w1 + w2 - w3 - w4 is orthogonal to the rows
     of Eq. (1). Hand calculation, CPR 1320 at 100 Hz: one count = q/dt = 2 pi / 1320 / 0.01
     = 0.476 rad/s, quantisation variance (q/dt)^2 / 6 = 0.0378; per wheel (0.05 + 0.02 |w|)^2
-    = 0.0025 (w = 0) or 0.0169 (w = 4); sigma_r = sqrt(0.0403 + 3 x 0.0547) = 0.452 rad/s, so
-    a 6-sigma gate (consistency_gate: 6; the default 0 is off) is 2.71 rad/s. Wheel 1 stuck while the others turn at 4 rad/s
-    (r = -4 rad/s): dropped, counted, the gyro fused alone; wheel 1 at 2 rad/s (r = -2): kept."""
-    c4 = round(4.0 * 0.01 / (2 * math.pi / 1320))  # counts per 10 ms at 4 rad/s: 8.4 -> 8
-    est, _ = fresh(odom={"consistency_gate": 6.0})
+    = 0.0025 (w = 0) or 0.0159 (w = 3.81); sigma_r = sqrt(0.0403 + 3 x 0.0537) = 0.449 rad/s,
+    so the default 6-sigma gate is 2.69 rad/s.
+    (a) wheel 1 stuck while the others turn at 8 counts / 10 ms (3.81 rad/s): r = -3.81
+    rad/s, suspect; its yaw rate (R/4)(w1 - w2 - w3 + w4)/(L+W) = 0.0075 (-3.81) / 0.19
+    = -0.150 rad/s against the gyro's 0 with sigma sqrt(3.1e-4 + 1e-6 + 2.5e-5) = 0.018 rad/s:
+    8 sigma, dropped; the gyro fused alone.
+    (b) wheels that fight, counts (10, 10, 6, 6): r = 8 counts = 3.81 rad/s, suspect, but
+    the yaw rate (10 - 10 - 6 + 6) = 0 agrees with the gyro: fused.
+    (c) a suspect sample without a gyro sample of its period: the wheel residual decides."""
+    c4 = round(4.0 * 0.01 / (2 * math.pi / 1320))  # 8.4 -> 8 counts per 10 ms
+    est, _ = fresh()
     est.on_encoders(10_000_000, [0, 0, 0, 0])
-    assert not est.on_encoders(20_000_000, [0, c4, c4, c4])
+    assert est.on_encoders(20_000_000, [0, c4, c4, c4])  # held for the gyro of its period
+    assert est.counters["encoders.suspect"] == 1
+    assert est.on_imu(20_000_000, 0.0)
     assert est.counters["encoders.inconsistent"] == 1
-    assert est.on_imu(20_000_000, 0.0)  # held for an odometry partner that never comes
-    est.estimate(20_000_000)  # ... so it goes in alone
     assert est.ekf.counters["gyro.accepted"] == 1 and est.ekf.counters["odom.accepted"] == 0
-    assert est.on_encoders(30_000_000, [c4 // 2, 2 * c4, 2 * c4, 2 * c4])  # r = -2 rad/s
-    assert est.counters["encoders.inconsistent"] == 1
-    off, _ = fresh()  # the default: the gate off, fused as before
+
+    est, _ = fresh()
+    est.on_encoders(10_000_000, [0, 0, 0, 0])
+    est.on_encoders(20_000_000, [10, 10, 6, 6])
+    est.on_imu(20_000_000, 0.0)
+    assert est.counters["encoders.suspect"] == 1 and est.counters["encoders.suspect_explained"] == 1
+    assert est.counters["encoders.inconsistent"] == 0
+    assert est.ekf.counters["odom.accepted"] == 1 and est.ekf.counters["gyro.accepted"] == 1
+
+    est, _ = fresh()
+    est.on_encoders(10_000_000, [0, 0, 0, 0])
+    est.on_encoders(20_000_000, [0, c4, c4, c4])
+    est.estimate(20_000_000)  # no gyro sample: the held odometry goes alone -> dropped
+    assert est.counters["encoders.inconsistent"] == 1 and est.ekf.counters["odom.accepted"] == 0
+
+    off, _ = fresh(odom={"consistency_gate": 0})  # the gate off: fused as before
     off.on_encoders(10_000_000, [0, 0, 0, 0])
-    assert off.on_encoders(20_000_000, [0, c4, c4, c4])
+    off.on_encoders(20_000_000, [0, c4, c4, c4])
+    off.on_imu(20_000_000, 0.0)
+    assert off.ekf.counters["odom.accepted"] == 1 and off.counters["encoders.suspect"] == 0
 
 
 def test_stuck_encoder_closed_loop_with_and_without_the_gate() -> None:

@@ -29,7 +29,8 @@ which components it fuses, gives its noise, and has its own Mahalanobis gate. YA
       history_s: 0.5              # late measurements within this are replayed
       reset_after_gated: 10
       odom:  {enabled: true, fuse: [vx_b, vy_b, omega], speed_sigma: 0.05,
-              speed_sigma_rel: 0.02, counts_per_rev: 1320, gate_probability: 0.99999}
+              speed_sigma_rel: 0.02, counts_per_rev: 1320, gate_probability: 0.99999,
+              consistency_gate: 6.0}   # wheel residual + gyro check (OdomFusion)
       gyro:  {enabled: true, sigma: 0.001, gate_probability: 0.99999,
               delay_s: null}      # null: half the IMU sample period (plant.sensors.imu)
       lidar: {enabled: true, fuse: [x, y, theta], sigma: [], gate_probability: 0.9999,
@@ -88,14 +89,16 @@ class OdomFusion:
     max_wheel_speed: float = 200.0  # [rad/s] faster = a counter glitch: invalid
     gate_probability: float = 0.99999  # [-] chi-square gate; 1: none
     #: [sigma] wheel-consistency gate: four wheels measure three body velocities, so
-    #: ``r = w1 + w2 - w3 - w4`` (orthogonal to the three rows of Eq. 1) should be noise; a
+    #: ``r = w1 + w2 - w3 - w4`` (orthogonal to the three rows of Eq. 1) should be noise. A
     #: sample with ``|r| > consistency_gate * sigma_r`` (sigma_r from the same per-wheel
-    #: variances as R) has a wheel that slips or an encoder that failed, and its odometry is
-    #: dropped (the gyro is still fused). 0 (the default): off. Off by default because the
-    #: twin integrates the four wheel speeds independently (spec Eq. 7 is a pseudo-inverse),
-    #: so saturation or large per-wheel disturbances make r large with correct encoders
-    #: (Case 2 of the paper trips a 6-sigma gate); on a real base r means slip: use ~6 there
-    consistency_gate: float = 0.0
+    #: variances as R) is *suspect*: a wheel slips or an encoder failed, or (in the twin,
+    #: whose wheels are independent states) the wheels fight without any sensor fault. The
+    #: gyro decides: the suspect odometry is dropped (the gyro fused alone) only when its yaw
+    #: rate also disagrees with the gyro's (minus the bias estimate) by more than the same
+    #: number of sigmas; without a gyro sample of its period, on the wheel residual alone.
+    #: A stuck or slipping wheel moves both residuals, wheels that merely fight move only r.
+    #: 0: off
+    consistency_gate: float = 6.0
     #: "midpoint" (stamp the interval-mean velocity at the interval's middle) or "end"
     stamp: str = "midpoint"
 
@@ -293,6 +296,8 @@ class EkfEstimator:
         self._odom_rows = tuple(ODOM_ROWS.index(f) for f in self.cfg.odom.fuse)
         self._gyro_R = np.array([[self.cfg.gyro.sigma ** 2]])
         self._pending = None
+        #: suspect odometry awaiting the gyro check: stamp -> (yaw rate, its variance)
+        self._suspects: dict[int, tuple[float, float]] = {}
 
     def _bad(self, src: str, why: str) -> bool:
         self.counters[f"{src}.invalid"] += 1
@@ -359,13 +364,17 @@ class EkfEstimator:
             return self._bad(src, "implausible_speed")
         var = [quant_var + (cfg.speed_sigma + cfg.speed_sigma_rel * abs(v)) ** 2 for v in speed]
         g = cfg.consistency_gate
+        suspect = False
         if g > 0.0:  # the redundant wheel equation (see OdomFusion.consistency_gate)
             r = speed[0] + speed[1] - speed[2] - speed[3]
-            if r * r > g * g * (var[0] + var[1] + var[2] + var[3]):
-                self.counters[f"{src}.inconsistent"] += 1
-                self._flush()  # a gyro sample waiting for this period goes in alone
-                return False
+            suspect = r * r > g * g * (var[0] + var[1] + var[2] + var[3])
+            if suspect:
+                self.counters[f"{src}.suspect"] += 1
         z, R = self._odom_from_speeds(speed, var)
+        if suspect:  # its yaw rate and variance, for the gyro check (_odom_rejected)
+            if len(self._suspects) >= 8:
+                del self._suspects[min(self._suspects)]
+            self._suspects[stamp] = (z[2], R[2][2])
         # built here from validated, finite speeds: R = J diag(var > 0) J^T is positive
         # definite (J has rank 3), so the filter's own input checks can be skipped
         rows = self._odom_rows
@@ -384,6 +393,8 @@ class EkfEstimator:
             self._pending = None
             if p[0] != kind and p[1] == stamp:
                 odom, gyro = ((z, R), (p[2], p[3])) if kind == "odom" else ((p[2], p[3]), (z, R))
+                if self._odom_rejected(stamp, gyro):
+                    return self._submit_one(("gyro", stamp, gyro[0], gyro[1]))
                 return self._submit_odom_gyro(stamp, odom, gyro)
             self._submit_one(p)
         other = self.cfg.gyro if kind == "odom" else self.cfg.odom
@@ -400,9 +411,27 @@ class EkfEstimator:
             self._pending = None
             self._submit_one(p)
 
+    def _odom_rejected(self, stamp: int, gyro: tuple[float, float] | None) -> bool:
+        """The wheel-consistency decision for the odometry of ``stamp`` (see
+        OdomFusion.consistency_gate): True = drop it. Only a suspect sample can be dropped;
+        with the gyro of its period, only if its yaw rate disagrees with the gyro's too."""
+        sus = self._suspects.pop(stamp, None)
+        if sus is None:
+            return False
+        if gyro is not None:
+            g = self.cfg.odom.consistency_gate
+            d = sus[0] - (gyro[0] - float(self.ekf.x[6]))  # odometry yaw rate - (gyro - b_g)
+            if d * d <= g * g * (sus[1] + gyro[1] + float(self.ekf.P[6, 6])):
+                self.counters["encoders.suspect_explained"] += 1  # the gyro agrees: fuse
+                return False
+        self.counters["encoders.inconsistent"] += 1
+        return True
+
     def _submit_one(self, p: tuple[str, int, Any, Any]) -> bool:
         kind, stamp, z, R = p
         if kind == "odom":
+            if self._odom_rejected(stamp, None):  # no gyro of its period: the residual decides
+                return False
             return self.ekf._submit("odom", stamp, np.array(z), np.array(R), self._odom_rows,
                                     self.cfg.odom.gate_probability, "odom").accepted
         return self.ekf._submit("gyro", stamp, np.array([z]), self._gyro_R, (0,),
