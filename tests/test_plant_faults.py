@@ -333,3 +333,10 @@ def test_faulted_trial_over_zenoh_equals_in_process(tmp_path: Path) -> None:
         a, b = getattr(ref, f), getattr(res, f)
         assert a.shape == b.shape, f
         assert np.array_equal(a, b), f
+    # what the faults did: the twin node's final status = the in-process runner's meta.
+    # By hand at 100 Hz: commands lost 1.0-1.3 s = 30 steps; supply sag 0.2-0.6 s = 40 steps;
+    # the 10 Hz scans at 0.3 .. 0.8 s = 6 dropped; motor gain 0.5-1.5 s = 100 steps
+    fc = ref.meta["fault_counters"]
+    assert res.meta["fault_counters"] == fc
+    assert (fc["fault.commands_lost"], fc["fault.supply_sag_steps"], fc["fault.lidar_dropped"],
+            fc["fault.motor_gain_steps"]) == (30, 40, 6, 100)

@@ -412,6 +412,11 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
     })
     if outcome is not None and "recorder_json" in outcome:
         meta_out["recorder"] = json.loads(outcome["recorder_json"])
+    if outcome is not None and "nodes_json" in outcome:  # the twin's final counters
+        twin_counters = json.loads(outcome["nodes_json"]).get("twin", {}).get("counters") or {}
+        fc = {k: int(v) for k, v in twin_counters.items() if k.startswith("fault.")}
+        if fc:
+            meta_out["fault_counters"] = fc
     result = TrialResult(
         name=trial.name, controller=trial.controller.display, t=t,
         truth=arr([xyt(truth[s]) for s in rows], 3),

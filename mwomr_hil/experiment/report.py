@@ -330,6 +330,7 @@ def build_report(exp: ExperimentSpec, trials: Sequence[TrialSpec],
             "metrics_vs_estimate": axis_stats(result.error("estimate")),
             "hosts": dict(result.meta.get("hosts") or {}),  # issue 6 (nodes: external)
             "faults": [dict(f) for f in trial.plant.faults],  # plant.faults, as configured
+            "fault_counters": dict(result.meta.get("fault_counters") or {}),  # what they did
             "repeat_group": trial.repeat_group,  # seeds: the controller this repeat is of
             "seed": trial.plant.seed,
         }
@@ -598,6 +599,12 @@ def _config_lines(exp: ExperimentSpec, trials: Sequence[TrialSpec],
         from ..plant.faults import describe, parse_faults
         lines.append("- injected faults (plant.faults; each has a metric window of its name): "
                      + "; ".join(describe(parse_faults(pl.faults))))
+        for t, r in zip(trials, results):
+            fc = r.meta.get("fault_counters") or {}
+            if fc:
+                lines.append(f"  - what they did, {t.name}: " + ", ".join(
+                    f"{k.removeprefix('fault.').replace('_', ' ')} {v}"
+                    for k, v in sorted(fc.items())))
     if pl.sensors:
         lines.append(f"- sensors: {_fmt_value(pl.sensors)}")
     if t0.estimator:

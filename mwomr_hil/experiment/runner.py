@@ -270,6 +270,10 @@ def run_trial_inprocess(trial: TrialSpec, *, controller_factory: ControllerFacto
         "event_counts": dict(event_counts),
         "wall_s": time.perf_counter() - wall0,
     })
+    from ..plant.faults import fault_counters
+    fc = fault_counters(twin, getattr(fb, "sensors", None))
+    if fc:  # what the injected faults did (the twin node reports the same in its status)
+        meta["fault_counters"] = fc
     return TrialResult(
         name=trial.name, controller=trial.controller.display, t=(np.arange(m, dtype=np.int64) * ts_ns) / 1e9,
         truth=arr(truth_l, 3), ref=arr(ref_l, 3), ref_v=arr(ref_v_l, 3), est=arr(est_l, 3),

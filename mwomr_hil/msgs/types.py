@@ -37,7 +37,7 @@ import msgspec
 from msgspec import Meta
 
 #: Version of this message set (stored in every MCAP channel's metadata and schema).
-VERSION = 1
+VERSION = 2
 
 _STRUCT = {"forbid_unknown_fields": True, "kw_only": True}
 
@@ -257,6 +257,11 @@ class NodeStatus(msgspec.Struct, **_STRUCT):
     deadline_misses: Annotated[_Int, _f("[-] deadlines missed (late or missing inputs)")]
     step: Annotated[int, Meta(ge=-1, description="[-] last control step handled, -1 none")] = -1
     pid: Annotated[_Int, _f("[-] process id")] = 0
+    #: message set 2: node-specific counters (the twin: what its injected faults did,
+    #: ``fault.commands_lost`` ..., docs/faults.md)
+    counters: Annotated[dict[str, int], _f("[-] node-specific counters, e.g. the twin's "
+                                           "fault.* counts")] = msgspec.field(
+        default_factory=dict)
 
 
 class Log(msgspec.Struct, **_STRUCT):

@@ -576,6 +576,10 @@ class Node:
         self.reason = reason
         self.publish_status()
 
+    def status_counters(self) -> dict[str, int]:
+        """Node-specific counters for ``NodeStatus.counters`` (a subclass adds its own)."""
+        return {}
+
     def publish_status(self) -> None:
         with self._err_lock:
             errors = dict(self.decode_errors)
@@ -584,7 +588,8 @@ class Node:
                 timestamp=ns_to_time(now_ns()), seq=0, node=self.name, state=self.state,  # type: ignore[arg-type]
                 trial=self.trial, reason=self.reason, msgs_in=dict(self.msgs_in),
                 msgs_out=dict(self.msgs_out), decode_errors=errors,
-                deadline_misses=self.deadline_misses, step=self.step, pid=os.getpid()))
+                deadline_misses=self.deadline_misses, step=self.step, pid=os.getpid(),
+                counters=self.status_counters()))
         self._next_health = time.monotonic_ns() + self.health_period_ns
 
     def log(self, level: int, text: str, _depth: int = 1) -> None:

@@ -222,6 +222,8 @@ class ActuatorFaults:
         self.n_lost = 0  # commands lost (command_drop)
         self.n_delayed = 0  # commands delivered late (command_delay)
         self.n_zeroed = 0  # steps at 0 V by the board's watchdog during a drop
+        self.n_gain = 0  # steps with a motor_gain fault active
+        self.n_sag = 0  # steps with a supply_sag fault active
 
     def link(self, t_ns: int, u_cmd: Sequence[float]) -> Sequence[float]:
         drop = next((f for f in self._drops if f.active(t_ns)), None)
@@ -252,9 +254,12 @@ class ActuatorFaults:
                        ) -> tuple[float, tuple[float, float, float, float] | None]:
         """(actuator limit [V], per-wheel torque factors or None when all are 1)."""
         um = u_max
+        sag = False
         for f in self._sags:
-            if f.active(t_ns) and f.value < um:
-                um = f.value
+            if f.active(t_ns):
+                sag = True
+                um = min(um, f.value)
+        self.n_sag += sag
         g = None
         for f in self._gains:
             if f.active(t_ns):
@@ -262,11 +267,22 @@ class ActuatorFaults:
                     g = [1.0, 1.0, 1.0, 1.0]
                 for w in f.wheels:
                     g[w] *= f.value
+        self.n_gain += g is not None
         return um, (None if g is None else (g[0], g[1], g[2], g[3]))
 
     def counters(self) -> dict[str, int]:
-        return {"commands_lost": self.n_lost, "commands_delayed": self.n_delayed,
-                "watchdog_zero_steps": self.n_zeroed}
+        """Per configured fault type: what it did (steps of the twin, commands)."""
+        types = {f.type for f in self.faults}
+        out: dict[str, int] = {}
+        if "command_drop" in types:
+            out.update(commands_lost=self.n_lost, watchdog_zero_steps=self.n_zeroed)
+        if "command_delay" in types:
+            out["commands_delayed"] = self.n_delayed
+        if "motor_gain" in types:
+            out["motor_gain_steps"] = self.n_gain
+        if "supply_sag" in types:
+            out["supply_sag_steps"] = self.n_sag
+        return out
 
 
 # -------------------------------------------------------------------------- on the sensors
@@ -326,6 +342,28 @@ class SensorFaults:
         return replace(sample, counts=true - self._lost, omega=omega)
 
     def counters(self) -> dict[str, int]:
-        out = {f"{s}_dropped": n for s, n in self.n_dropped.items() if n}
-        out.update({f"{s}_altered": n for s, n in self.n_altered.items() if n})
+        """Per configured fault: samples dropped or altered, by sensor."""
+        out: dict[str, int] = {}
+        for f in self.faults:
+            if f.type == "sensor_blackout":
+                out[f"{f.sensor}_dropped"] = self.n_dropped[f.sensor]
+            elif f.type == "encoder_stuck":
+                out["encoders_altered"] = self.n_altered["encoders"]
+            else:  # gyro_bias_step
+                out["imu_altered"] = self.n_altered["imu"]
         return out
+
+
+def fault_counters(twin: Any, sensors: Any = None) -> dict[str, int]:
+    """What the injected faults did in a trial, ``fault.<counter>``: the twin's
+    (:meth:`ActuatorFaults.counters`) and the sensor models' (:meth:`SensorFaults.counters`,
+    when ``sensors`` has them); {} without faults. The in-process runner puts it in the
+    result's meta, the twin node in its status (``counters``), so both runs report the same."""
+    out: dict[str, int] = {}
+    af = getattr(twin, "faults", None)
+    if af:
+        out.update(af.counters())
+    sf = getattr(sensors, "faults", None)
+    if sf:
+        out.update(sf.counters())
+    return {f"fault.{k}": int(v) for k, v in out.items()}
