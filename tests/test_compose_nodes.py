@@ -26,7 +26,9 @@ def test_names_and_groups() -> None:
     assert parse_node_names("estimator+controller") == ("estimator", "controller")
     assert parse_node_names("bridge") == ("bridge",)
     for bad, words in (("estimator+bridge", "only the trial nodes"),
-                       ("controller+controller", "each once"), ("nope", "unknown node")):
+                       ("controller+controller", "each once"), ("nope", "unknown node"),
+                       ("twin+controller", "close the control loop"),
+                       ("twin+estimator+controller", "close the control loop")):
         with pytest.raises(NodeError) as exc:
             parse_node_names(bad)
         assert words in str(exc.value)

@@ -16,7 +16,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from pathlib import Path
+
 from mwomr_hil.control import make_controller
+from mwomr_hil.experiment.config import load_experiment
+from mwomr_hil.experiment.runner import run_trial_inprocess
 from mwomr_hil.estimation.estimator import EkfEstimator, EstimatorConfig
 from mwomr_hil.nodes.placeholder import EstimatorFeedback
 from mwomr_hil.experiment.spec import ControllerSpec, PlantSpec, TrialSpec
@@ -25,6 +29,7 @@ from mwomr_hil.experiment.runner import build_twin
 from mwomr_hil.trajectory import make_trajectory
 
 DEG = math.pi / 180
+ROOT = Path(__file__).resolve().parents[1]
 
 
 # ----------------------------------------------------------------------------- bad inputs
@@ -302,3 +307,26 @@ def test_stuck_encoder_closed_loop_with_and_without_the_gate() -> None:
                      fb.estimator.health().get("encoders.inconsistent", 0))
     assert res[6.0][0] < 0.03 and res[6.0][1] >= 50
     assert res[0.0][0] > 0.08 and res[0.0][1] == 0
+
+
+@pytest.mark.parametrize("imu_hz", [200.0, 50.0])
+def test_gate_uses_the_nearest_gyro_when_rates_differ(imu_hz: float) -> None:
+    """IMU at 200 or 50 Hz, encoders at 100 Hz: no gyro sample shares an odometry stamp, so
+    the gate checks a suspect sample against the latest gyro sample within one IMU period
+    (review finding: it fell back to the wheel residual alone and dropped the good odometry
+    of the fault-free, saturating Case 2: x RMSE 7.5 -> 23.8 mm at 200 Hz). Case 2 with the
+    gate gives the gate-off floats; a stuck encoder is still caught."""
+    exp = load_experiment(ROOT / "experiments" / "paper_circle_saturation.yaml")
+    t = exp.trials[0]
+    t = replace(t, duration_s=20.0, plant=replace(t.plant, sensors={"imu": {"rate_hz": imu_hz}}))
+    runs = [run_trial_inprocess(replace(t, estimator={"type": "ekf",
+                                                      "odom": {"consistency_gate": g}}))
+            for g in (6.0, 0.0)]
+    assert np.array_equal(runs[0].truth, runs[1].truth)
+    fault = ({"type": "encoder_stuck", "wheels": [1], "start_s": 45.0, "end_s": 46.0},)
+    base = lemniscate_trial(46.5, sensors={"imu": {"rate_hz": imu_hz}})
+    tr = replace(base, plant=replace(base.plant, faults=fault))
+    tt, est, truth, fb = closed_loop(tr)
+    d = est_error(est, truth)
+    assert float(np.hypot(d[:, 0], d[:, 1])[tt >= 44.0].max()) < 0.03
+    assert fb.estimator.health().get("encoders.inconsistent", 0) >= 50

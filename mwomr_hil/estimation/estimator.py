@@ -275,6 +275,14 @@ class EkfEstimator:
         #: a measurement waiting for its partner of the same stamp (odometry <-> gyro)
         self._pending: tuple[str, int, Any, Any] | None = None
         self._t0 = 0  # [ns] the filter's start
+        #: suspect odometry awaiting the gyro check: stamp -> (yaw rate, its variance)
+        self._suspects: dict[int, tuple[float, float]] = {}
+        #: the latest gyro measurement (stamp, rate, variance), for the check of a suspect
+        #: odometry sample whose stamp no gyro sample shares (other rates, host stamps)
+        self._last_gyro: tuple[int, float, float] | None = None
+        #: [ns] how far apart a gyro sample may be to check an odometry sample: one IMU
+        #: period (the gyro is the period's mean rate)
+        self._gyro_tol_ns = max(2 * self.gyro_delay_ns, 1)
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any] | None, robot: RobotParams = PAPER,
@@ -296,8 +304,8 @@ class EkfEstimator:
         self._odom_rows = tuple(ODOM_ROWS.index(f) for f in self.cfg.odom.fuse)
         self._gyro_R = np.array([[self.cfg.gyro.sigma ** 2]])
         self._pending = None
-        #: suspect odometry awaiting the gyro check: stamp -> (yaw rate, its variance)
-        self._suspects: dict[int, tuple[float, float]] = {}
+        self._suspects = {}
+        self._last_gyro = None
 
     def _bad(self, src: str, why: str) -> bool:
         self.counters[f"{src}.invalid"] += 1
@@ -388,6 +396,8 @@ class EkfEstimator:
         """A validated odometry (z, R lists) or gyro (rate, variance) measurement: fused with
         the waiting partner of the same stamp in one update, else held for it (if the other
         sensor is on), else submitted alone. True if fused or held."""
+        if kind == "gyro":
+            self._last_gyro = (stamp, z, R)
         p = self._pending
         if p is not None:
             self._pending = None
@@ -414,10 +424,14 @@ class EkfEstimator:
     def _odom_rejected(self, stamp: int, gyro: tuple[float, float] | None) -> bool:
         """The wheel-consistency decision for the odometry of ``stamp`` (see
         OdomFusion.consistency_gate): True = drop it. Only a suspect sample can be dropped;
-        with the gyro of its period, only if its yaw rate disagrees with the gyro's too."""
+        with the gyro of its period (or the latest gyro sample within one IMU period), only
+        if its yaw rate disagrees with the gyro's too."""
         sus = self._suspects.pop(stamp, None)
         if sus is None:
             return False
+        lg = self._last_gyro
+        if gyro is None and lg is not None and abs(lg[0] - stamp) <= self._gyro_tol_ns:
+            gyro = (lg[1], lg[2])  # no gyro sample of this stamp: the nearest one, one period
         if gyro is not None:
             g = self.cfg.odom.consistency_gate
             d = sus[0] - (gyro[0] - float(self.ekf.x[6]))  # odometry yaw rate - (gyro - b_g)

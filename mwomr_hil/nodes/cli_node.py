@@ -50,6 +50,12 @@ def parse_node_names(text: str) -> tuple[str, ...]:
     if bad or len(set(names)) != len(names):
         raise NodeError(f"cannot compose {text!r}: only the trial nodes {', '.join(NODES)} "
                         f"can share a process, each once")
+    if "twin" in names and "controller" in names:
+        # the session delivers locally inside put(): the twin's sensors -> the controller's
+        # command -> the twin's next step would nest one call per step (a stack overflow)
+        raise NodeError(f"cannot compose {text!r}: the twin and the controller close the "
+                        f"control loop; in one process each step would call the next. "
+                        f"Compose estimator+controller or twin+estimator")
     return names
 
 

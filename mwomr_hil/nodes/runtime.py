@@ -648,8 +648,11 @@ def run_nodes_process(makers: Sequence[Callable[[zenoh.Session], Node]], zopts: 
             def body(i: int) -> None:
                 try:
                     codes[i] = nodes[i].run()
-                except BaseException:
+                except BaseException as exc:
                     codes[i] = 1
+                    with contextlib.suppress(Exception):  # say which node, and why
+                        nodes[i].set_state("faulted", f"node thread crashed: "
+                                                      f"{type(exc).__name__}: {exc}")
                     raise
                 finally:  # one node ending ends the process: stop the others too
                     for n in nodes:
