@@ -38,7 +38,7 @@ def test_names_and_groups() -> None:
     with pytest.raises(ManagerError, match="two or more"):
         process_groups(["twin"])
     with pytest.raises(ManagerError, match="already composed"):
-        process_groups(["estimator+controller", "twin+controller"])
+        process_groups(["estimator+controller", "twin+estimator"])
 
 
 def test_cli_rejects_a_bad_composition() -> None:
