@@ -41,6 +41,7 @@ def test_t_quantiles_match_the_tables() -> None:
     assert t975(1) == 12.706 and t975(10) == 2.228 and t975(30) == 2.042
     assert t975(40) == pytest.approx(2.021, abs=2e-3)
     assert t975(100) == pytest.approx(1.984, abs=1e-3)
+    assert t975(31) == pytest.approx(2.0395, abs=2e-4)  # table value, df 31
     with pytest.raises(ValueError):
         t975(0)
 
@@ -74,7 +75,13 @@ def test_paired_differences_use_matching_seeds_only() -> None:
     assert r["n"] == 2 and r["mean"] == pytest.approx(0.0, abs=1e-15)
     assert r["b_smaller"] == 1
     rep = repeats_report(a + b + [{**_entry("c", 1, 9.0), "faulted": "stalled"}])
-    assert rep is not None and list(rep["groups"]) == ["a", "b"]  # faulted repeat left out
+    assert rep is not None and list(rep["groups"]) == ["a", "b", "c"]
+    assert rep["groups"]["c"]["faulted"] == 1  # its only repeat faulted: kept, n = 0
+    assert rep["groups"]["c"]["metrics"]["x"]["rmse"]["n"] == 0
+    # every repeat of the first controller faulted: it stays the baseline (review finding:
+    # the baseline silently became the next controller)
+    allf = [{**e, "faulted": "x"} for e in a] + b
+    assert repeats_report(allf)["baseline"] == "a"
     assert rep["groups"]["a"]["metrics"]["x"]["rmse"]["mean"] == 2.0
     assert repeats_report([{"repeat_group": None, "metrics": {}}]) is None
 
@@ -126,6 +133,30 @@ def test_report_over_seeds_in_process(tmp_path: Path) -> None:
     assert rep["repeats"]["paired"]["nftsmc"]["metrics"]["x"]["rmse"]["n"] == 3
     md = (tmp_path / "out" / "report.md").read_text()
     assert "## Repeats over seeds" in md and "| csmc | 3 |" in md and "csmc s2" in md
+
+
+def test_report_from_mcaps_keeps_the_experiment_order(tmp_path: Path) -> None:
+    """`mwomr-hil report` of a seeds run's MCAP files given in another order (a shell glob
+    sorts bfanftsmc before csmc): the trials are put back in the experiment's order, so the
+    baseline of the paired differences is still its first controller (review finding: the
+    baseline followed the file order and every difference flipped sign)."""
+    p = tmp_path / "s.yaml"
+    p.write_text(_yaml("seeds: [1, 2]", duration=1).replace("[csmc, nftsmc]", "[nftsmc, csmc]")
+                 + f"robot_id: order{abs(hash(str(tmp_path))) % 10 ** 6}\n")
+    r = subprocess.run([sys.executable, "-m", "mwomr_hil.cli", "run", str(p), "--no-figures",
+                        "--out", str(tmp_path / "run")], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    mcaps = sorted(str(m) for m in (tmp_path / "run").glob("*.mcap"))  # csmc-* first
+    assert Path(mcaps[0]).name.startswith("csmc")
+    r = subprocess.run([sys.executable, "-m", "mwomr_hil.cli", "report", *mcaps, "--out",
+                        str(tmp_path / "rep"), "--no-figures"], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    a = json.loads((tmp_path / "run" / "report.json").read_text())["repeats"]
+    b = json.loads((tmp_path / "rep" / "report.json").read_text())["repeats"]
+    assert b["baseline"] == a["baseline"] == "nftsmc"
+    assert b == a
 
 
 def test_repeats_run_over_zenoh_like_in_process(tmp_path: Path) -> None:

@@ -38,6 +38,30 @@ def _trial_of(meta: Any, path: str) -> tuple[TrialSpec, str | None, dict[str, An
                     f"expected a TrialSpec (or a mapping with one under 'trial')")
 
 
+def _experiment_order(raw: Any, trials: list[TrialSpec]) -> list[int] | None:
+    """Indices that put ``trials`` in the experiment's order (its ``controllers`` list, then
+    the seeds as listed), so that e.g. the repeats' baseline is the experiment's first
+    controller and not the first file of a shell glob; None when the experiment is unknown."""
+    from .config import slug
+    ctrls = raw.get("controllers") if isinstance(raw, dict) else None
+    if not isinstance(ctrls, list):
+        return None
+    rank: dict[str, int] = {}
+    for i, c in enumerate(ctrls):
+        name = c if isinstance(c, str) else (c.get("label") or c.get("name")) \
+            if isinstance(c, dict) else None
+        if isinstance(name, str):
+            rank.setdefault(slug(name), i)
+    seeds = raw.get("seeds") if isinstance(raw.get("seeds"), list) else []
+
+    def key(i: int) -> tuple[int, int, int]:
+        t = trials[i]
+        group = t.repeat_group or t.name
+        seed = seeds.index(t.plant.seed) if t.plant.seed in seeds else len(seeds)
+        return (rank.get(group, len(rank)), seed, i)
+    return sorted(range(len(trials)), key=key)
+
+
 def main(args: argparse.Namespace) -> int:
     try:
         from .recorder import read_trial  # type: ignore[attr-defined]
@@ -68,12 +92,15 @@ def main(args: argparse.Namespace) -> int:
             names.append(exp_name)
         raw = raw or raw_i
     name = args.name or "+".join(names) or "report"
+    mcaps = list(args.mcaps)
+    order = _experiment_order(raw, trials)
+    if order is not None:  # the experiment's trial order, whatever order the files came in
+        trials, results, mcaps = ([x[i] for i in order] for x in (trials, results, mcaps))
     exp = ExperimentSpec(name=name, trials=tuple(trials), source=", ".join(args.mcaps),
                          raw=raw)
     from .report import build_report, exit_status
     out = Path(args.out)
-    report = build_report(exp, trials, results, out, list(args.mcaps),
-                          figures=not args.no_figures)
+    report = build_report(exp, trials, results, out, mcaps, figures=not args.no_figures)
     status = exit_status(results, report)
     print(f"report: {out / 'report.md'} (json: {out / 'report.json'}); exit {status}")
     return status

@@ -30,13 +30,14 @@ _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
 
 def t975(df: int) -> float:
     """The 97.5 % quantile of Student's t with ``df`` degrees of freedom (df >= 1); beyond the
-    table, the Cornish-Fisher expansion ``z + (z^3 + z) / (4 df)`` (error < 0.002 at df 31)."""
+    table, the Cornish-Fisher expansion to second order, ``z + (z^3 + z) / (4 df) +
+    (5 z^5 + 16 z^3 + 3 z) / (96 df^2)`` (2.0394 at df 31 against 2.0395)."""
     if df < 1:
         raise ValueError(f"t quantile needs df >= 1, got {df}")
     if df <= len(_T975):
         return _T975[df - 1]
     z = 1.959964
-    return z + (z ** 3 + z) / (4.0 * df)
+    return z + (z ** 3 + z) / (4.0 * df) + (5 * z ** 5 + 16 * z ** 3 + 3 * z) / (96.0 * df * df)
 
 
 def summary(values: Sequence[float]) -> dict[str, Any]:
@@ -61,18 +62,22 @@ def _metric(entry: Mapping[str, Any], axis: str, kind: str) -> float | None:
 
 
 def groups(entries: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
-    """The report's trial entries by ``repeat_group`` (insertion order), faulted ones left out."""
+    """The report's trial entries by ``repeat_group`` (trial order), faulted ones left out; a
+    group whose every repeat faulted is kept, empty."""
     out: dict[str, list[Mapping[str, Any]]] = {}
     for e in entries:
         g = e.get("repeat_group")
-        if g and not e.get("faulted"):
-            out.setdefault(g, []).append(e)
+        if g:
+            members = out.setdefault(g, [])
+            if not e.get("faulted"):
+                members.append(e)
     return out
 
 
-def group_stats(members: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Per axis and metric kind, :func:`summary` over the group's trials."""
-    return {"seeds": [e.get("seed") for e in members],
+def group_stats(members: Sequence[Mapping[str, Any]], faulted: int = 0) -> dict[str, Any]:
+    """Per axis and metric kind, :func:`summary` over the group's trials; ``faulted``: the
+    group's repeats left out because they faulted."""
+    return {"seeds": [e.get("seed") for e in members], "faulted": faulted,
             "metrics": {a: {k: summary([_metric(e, a, k) for e in members]) for k in KINDS}
                         for a in AXES}}
 
@@ -100,8 +105,10 @@ def repeats_report(entries: Sequence[Mapping[str, Any]]) -> dict[str, Any] | Non
     if not gs:
         return None
     names = list(gs)
-    base = names[0]
-    return {"groups": {g: group_stats(m) for g, m in gs.items()},
+    base = names[0]  # the experiment's first controller, even if all its repeats faulted
+    nfault = {g: sum(1 for e in entries if e.get("repeat_group") == g and e.get("faulted"))
+              for g in names}
+    return {"groups": {g: group_stats(m, nfault[g]) for g, m in gs.items()},
             "baseline": base,
             "paired": {g: paired(gs[base], gs[g]) for g in names[1:]},
             "method": "mean, sample std (n-1), range and Student-t 95 % interval of the mean "

@@ -504,12 +504,13 @@ def _repeats_lines(report: Mapping[str, Any]) -> list[str]:
              "Each controller ran once per seed of `seeds:` (the plant's seed: sensor noise, "
              "random disturbances without their own seed). Mean ± sample standard deviation "
              "over the seeds (n per row; faulted repeats left out).", ""]
-    header = ["controller", "n"] + [f"{AXIS_TITLE[a]} {k} [{AXIS_UNIT[a]}]"
-                                    for a in AXES for k in ("RMSE", "MAXE")]
+    header = ["controller", "n (faulted)"] + [f"{AXIS_TITLE[a]} {k} [{AXIS_UNIT[a]}]"
+                                              for a in AXES for k in ("RMSE", "MAXE")]
     rows = []
     for g, st in groups.items():
         m = st["metrics"]
-        rows.append([g, str(m["x"]["rmse"]["n"])]
+        nf = st.get("faulted", 0)
+        rows.append([g, str(m["x"]["rmse"]["n"]) + (f" ({nf})" if nf else "")]
                     + [_pm(m[a][k], scale[a], dig[a]) for a in AXES for k in ("rmse", "maxe")])
     lines += _table(header, rows)
     if rep.get("paired"):
