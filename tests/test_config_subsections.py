@@ -130,7 +130,7 @@ def test_plant_bridge_unknown_keys_at_their_lines() -> None:
             deadman: 0.1
             serial: {port: /tmp/mcu.pty, baud: 9600}
         """)
-    allowed = "can, can_log, deadman_s, profile, serial, stamps, watchdog_s"
+    allowed = "can, can_log, can_record, deadman_s, profile, serial, stamps, watchdog_s"
     assert errs == [
         f"{at(text, 'deadman')}: plant.bridge.deadman: unknown key (did you mean "
         f"'deadman_s'?); allowed: {allowed}",
@@ -178,8 +178,8 @@ def test_plant_bridge_is_checked_with_via_direct_too() -> None:
     # a typo is a typo even while the bridge is switched off
     text, errs = errors_of("plant: {via: direct, bridge: {watchdog: 0.2}}\n")
     assert errs == [f"{at(text, 'watchdog')}: plant.bridge.watchdog: unknown key (did you mean "
-                    f"'watchdog_s'?); allowed: can, can_log, deadman_s, profile, serial, "
-                    f"stamps, watchdog_s"]
+                    f"'watchdog_s'?); allowed: can, can_log, can_record, deadman_s, profile, "
+                    f"serial, stamps, watchdog_s"]
 
 
 def test_full_bridge_section_loads_and_is_what_the_run_uses() -> None:

@@ -61,6 +61,10 @@ def examples() -> dict[type, msgspec.Struct]:
                                    msgs_out={}, decode_errors={}, deadline_misses=0),
         T.TrialControl: T.TrialControl(timestamp=TS, seq=0, command="prepare", trial="t",
                                        epoch_ns=1, digest="ab"),
+        T.CanFrames: T.CanFrames(timestamp=TS, seq=0, channel="udp_multicast:239.74.163.2",
+                                 frames=[T.CanFrame(t_ns=1, id=0x100, extended=False, rx=False,
+                                                    dlc=8, data="00" * 8,
+                                                    name="HOST_MotorCmdA")]),
     }
 
 

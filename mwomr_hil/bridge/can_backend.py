@@ -8,7 +8,9 @@ delivers a sender's own frames back to it, which the direction filter of
 :class:`~mwomr_hil.bridge.backend.DriverBackend` drops.
 
 Optionally every frame sent and received is logged with python-can's writers (the file
-extension chooses: ``.blf``, ``.asc``, ``.log``, ``.csv``, ``.trc``...).
+extension chooses: ``.blf``, ``.asc``, ``.log``, ``.csv``, ``.trc``...), and handed to any
+further python-can listener added with :meth:`CanBackend.add_listener` (the bridge's
+``--can-record``: :class:`~mwomr_hil.bridge.can_record.CanFrameRecorder`).
 """
 
 from __future__ import annotations
@@ -72,6 +74,8 @@ class CanBackend(DriverBackend):
     def _send_internal(self, frame: Frame) -> None:
         msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
                           is_extended_id=False, timestamp=time.time(), is_rx=False)
+        for listener in getattr(self, "_added", ()):  # before the bus has it: causal order
+            listener.on_message_received(msg)
         try:
             self.bus.send(msg, timeout=0.05)
         except can.CanError as exc:
@@ -80,6 +84,25 @@ class CanBackend(DriverBackend):
                 f" (bus-off, no other node acknowledging, or the TX queue is full)") from exc
         if self._logger is not None:
             self._logger.on_message_received(msg)
+
+    def add_listener(self, listener: can.Listener) -> None:
+        """Hand every frame the log gets (sent, received from the other node, error frames)
+        to ``listener.on_message_received`` too, from now on and across :meth:`reopen`. A
+        frame to send reaches it just *before* the bus (so a reply the listener gets later
+        is later in its order; a failed send is in the bridge's ``send_error`` count), where
+        the log gets it after. The caller stops it (:meth:`shutdown` stops only the log)."""
+        self._added: list[Any] = [*getattr(self, "_added", ()), listener]
+
+    def _tap(self, msg: can.Message) -> None:
+        if self._logger is not None:
+            self._logger.on_message_received(msg)
+        for listener in getattr(self, "_added", ()):
+            listener.on_message_received(msg)
+
+    @property
+    def channel_info(self) -> str:
+        """The bus, e.g. ``udp_multicast:239.74.163.2:43113`` or python-can's channel_info."""
+        return self._channel_info
 
     def _recv_internal(self, timeout: float | None) -> Frame | None:
         try:
@@ -100,15 +123,13 @@ class CanBackend(DriverBackend):
             return None
         if msg.is_error_frame:
             self._count("error_frame", f"error frame 0x{msg.arbitration_id:x}")
-            if self._logger is not None:
-                self._logger.on_message_received(msg)
+            self._tap(msg)
             return None
         if msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
             return Frame(0x800 | (msg.arbitration_id & 0x7FF), b"")  # not ours: filtered
         if msg.arbitration_id not in self.rx_ids:
             return Frame(msg.arbitration_id, b"")  # own echo or another node's: filtered
-        if self._logger is not None:
-            self._logger.on_message_received(msg)
+        self._tap(msg)
         return Frame(msg.arbitration_id, bytes(msg.data), msg.timestamp)
 
     def _close_internal(self) -> None:

@@ -12,6 +12,7 @@ Trial YAML (every key optional)::
         can: {interface: udp_multicast, channel: 239.74.163.2, port: 43113, bitrate: 500000}
         serial: {port: /tmp/mwomr-mcu.pty, baudrate: 921600}
         can_log: run.blf            # log every CAN frame (python-can BLF/ASC/...)
+        can_record: true            # every CAN frame into the trial's MCAP (bridge/can)
 
 Any other key under ``can`` goes to :func:`can.Bus` as is (python-can's configuration). For
 CAN across processes on one machine the default is ``udp_multicast`` on a port chosen per run,
@@ -30,7 +31,8 @@ from typing import Any
 from .errors import ProfileError
 
 DEFAULT_MCAST_GROUP = "239.74.163.2"
-_TOP = {"profile", "deadman_s", "watchdog_s", "can", "serial", "can_log", "stamps"}
+_TOP = {"profile", "deadman_s", "watchdog_s", "can", "serial", "can_log", "can_record",
+        "stamps"}
 
 
 class SettingsError(ValueError):
@@ -44,6 +46,7 @@ class TransportSettings:
     serial_port: str = ""  # device path / pyserial URL (emulator: where to link its pty)
     baudrate: int = 921600
     can_log: str | None = None  # BLF / ASC / ... file of every CAN frame
+    can_record: bool = False  # publish every CAN frame on bridge/can (the trial's MCAP)
     profile: str = "paper_robot"
     deadman_s: float = 0.08  # [s]
     watchdog_s: float = 0.2  # [s]
@@ -78,6 +81,8 @@ class TransportSettings:
                 out += ["--can-option", f"{k}={v}"]
             if self.can_log:
                 out += ["--can-log", self.can_log]
+            if self.can_record:
+                out += ["--can-record"]
         else:
             out += ["--serial-port", self.serial_port, "--baudrate", str(self.baudrate)]
         return out
@@ -132,10 +137,17 @@ def from_plant(via: str, bridge: dict[str, Any] | None, where: str = "plant.brid
     stamps = b.get("stamps", "mcu")  # the emulator's MCU clock is the trial's clock
     if stamps not in ("host", "mcu"):
         raise SettingsError(f"{where}.stamps = {stamps!r}: host or mcu")
+    record = b.get("can_record", False)
+    if not isinstance(record, bool):
+        raise SettingsError(f"{where}.can_record = {record!r}: true or false")
+    if record and via != "can":
+        raise SettingsError(f"{where}.can_record: records CAN frames, and plant.via is "
+                            f"{via!r} (the serial link has none): remove it or use via: can")
     return TransportSettings(
         backend=via, can=dict(can), serial_port=str(ser.get("port", "")),
         baudrate=int(_num(f"{where}.serial.baudrate", ser.get("baudrate", 921600))),
-        can_log=b.get("can_log"), profile=str(b.get("profile", "paper_robot")),
+        can_log=b.get("can_log"), can_record=record,
+        profile=str(b.get("profile", "paper_robot")),
         deadman_s=_num(f"{where}.deadman_s", b.get("deadman_s", TransportSettings.deadman_s)),
         watchdog_s=_num(f"{where}.watchdog_s", b.get("watchdog_s", 0.2)), stamps=stamps)
 
@@ -144,14 +156,15 @@ _SERIAL_KEYS = ("port", "baudrate")
 
 
 def _typed(at: str, v: Any, kind: str) -> list[str]:
-    """[] if ``v`` is a ``kind`` (str, positive, count, channel, ip_port), else its error."""
-    ok = {"str": isinstance(v, str),
+    """[] if ``v`` is a ``kind`` (str, bool, positive, count, channel, ip_port), else its
+    error."""
+    ok = {"str": isinstance(v, str), "bool": isinstance(v, bool),
           "positive": not isinstance(v, bool) and isinstance(v, (int, float))
           and math.isfinite(v) and v > 0,
           "count": type(v) is int and v > 0,
           "channel": isinstance(v, str) or type(v) is int,
           "ip_port": type(v) is int and 0 < v < 65536}[kind]
-    what = {"str": "a string", "positive": "a finite number > 0",
+    what = {"str": "a string", "bool": "true or false", "positive": "a finite number > 0",
             "count": "an integer > 0", "channel": "a string or an integer (can0, 0, ...)",
             "ip_port": "an integer 1..65535"}[kind]
     return [] if ok else [f"{at}: expected {what}, got {v!r}"]
@@ -194,14 +207,16 @@ def plant_bridge_errors(bridge: Any, where: str = "plant.bridge") -> list[str]:
     when valid): the load-time check of ``mwomr-hil check`` / ``run``
     (:mod:`mwomr_hil.experiment.config` adds each key's YAML line). Beyond what
     :func:`from_plant` checks (it stops at the first problem): the types of ``profile``,
-    ``can_log``, ``serial.port`` and of the well-known ``can`` keys, that the driver profile
-    loads, that python-can has ``can.interface`` and writes ``can_log``'s format."""
+    ``can_log``, ``can_record``, ``serial.port`` and of the well-known ``can`` keys, that the
+    driver profile loads, that python-can has ``can.interface`` and writes ``can_log``'s
+    format."""
     if bridge is None:
         return []
     if not isinstance(bridge, dict):
         return [f"{where}: expected a mapping, got {bridge!r}"]
     errs = _unknown(bridge, _TOP, where)
-    kinds = {"profile": "str", "can_log": "str", "deadman_s": "positive", "watchdog_s": "positive"}
+    kinds = {"profile": "str", "can_log": "str", "can_record": "bool", "deadman_s": "positive",
+             "watchdog_s": "positive"}
     for k, kind in kinds.items():
         errs += _typed(f"{where}.{k}", bridge[k], kind) if k in bridge else []
     if "stamps" in bridge and bridge["stamps"] not in ("host", "mcu"):
@@ -262,6 +277,10 @@ def add_transport_arguments(parser: argparse.ArgumentParser) -> None:
                    help="any other can.Bus keyword (e.g. port=43113 for udp_multicast)")
     g.add_argument("--can-log", default=None, metavar="FILE",
                    help="log every CAN frame with python-can (.blf, .asc, .log, .csv)")
+    g.add_argument("--can-record", action="store_true", default=None,
+                   help="bridge: publish every CAN frame sent and received on "
+                        "mwomr/<robot>/bridge/can, in batches every 50 ms (the trial's MCAP "
+                        "records it; CAN only)")
     g.add_argument("--serial-port", default=None, metavar="PATH",
                    help="serial device or pyserial URL (mcu-emulator: where to create its "
                         "pseudo-terminal)")
@@ -304,6 +323,8 @@ def from_args(args: argparse.Namespace, base: TransportSettings | None = None
         upd["baudrate"] = int(args.baudrate)
     if getattr(args, "can_log", None):
         upd["can_log"] = args.can_log
+    if getattr(args, "can_record", None):
+        upd["can_record"] = True
     if getattr(args, "profile", None):
         upd["profile"] = args.profile
     if getattr(args, "deadman_ms", None) is not None:

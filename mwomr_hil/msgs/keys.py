@@ -23,6 +23,7 @@ log                    every node           Log (foxglove.Log)
 status/<node>          every node           NodeStatus: health, state, counters
 trial/control          manager              TrialControl: prepare / start / stop
 alive/<node>           every node           liveliness token (no messages)
+bridge/can             bridge (can_record)  CanFrames: batches of the CAN frames sent / received
 =====================  ===================  =====================================================
 """
 
@@ -53,6 +54,7 @@ LOG = "log"
 STATUS = "status"  # status/<node>
 TRIAL_CONTROL = "trial/control"
 ALIVE = "alive"  # alive/<node>: liveliness tokens only
+BRIDGE_CAN = "bridge/can"  # the bridge's CAN traffic (--can-record), batches
 
 #: key suffix -> message type (``status/*`` stands for every ``status/<node>``)
 TOPICS: dict[str, type[msgspec.Struct]] = {
@@ -71,6 +73,7 @@ TOPICS: dict[str, type[msgspec.Struct]] = {
     LOG: t.Log,
     STATUS + "/*": t.NodeStatus,
     TRIAL_CONTROL: t.TrialControl,
+    BRIDGE_CAN: t.CanFrames,
 }
 
 _ID = re.compile(r"[A-Za-z0-9_-]+")

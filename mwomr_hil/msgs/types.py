@@ -214,6 +214,36 @@ class ControllerDiag(msgspec.Struct, **_STRUCT):
     compute_ns: Annotated[int, Meta(ge=0, description="[ns] wall time of the control step")] = 0
 
 
+# --------------------------------------------------------------------------- motor-driver bus
+class CanFrame(msgspec.Struct, **_STRUCT):
+    """One CAN frame the bridge sent or received (inside :class:`CanFrames`)."""
+
+    t_ns: Annotated[_Int, _f("[ns] host wall clock (Unix epoch) when the bridge sent the frame "
+                             "or took it from the bus: the clock of the MCAP log_time")]
+    id: Annotated[_Int, _f("[-] arbitration id (11-bit for the protocol's frames)")]
+    extended: Annotated[bool, _f("29-bit (extended) arbitration id")]
+    rx: Annotated[bool, _f("received from the bus (true) or sent by the bridge (false)")]
+    dlc: Annotated[int, Meta(ge=0, le=64, description="[bytes] data length")]
+    data: Annotated[str, _f("data bytes as lower-case hex, two digits per byte")]
+    error: Annotated[bool, _f("a CAN error frame (reported by the interface)")] = False
+    name: Annotated[str, _f("DBC message name (drivers/mwomr_stm32.dbc), '' if not in it")] = ""
+
+
+class CanFrames(msgspec.Struct, **_STRUCT):
+    """A batch of the motor-driver bus traffic (key ``bridge/can``, the bridge with
+    ``--can-record`` / ``plant.bridge.can_record``), ``mwomr.CanFrames``: every frame the
+    bridge sent and every frame of the MCU it received, in time order, since the previous
+    batch (docs/bridge.md, "CAN frames in the trial's MCAP")."""
+
+    timestamp: Annotated[Time, _f("time of the first frame (its t_ns)")]
+    seq: Seq
+    channel: Annotated[str, _f("the bus: python-can interface and channel")]
+    frames: Annotated[list[CanFrame], _f("frames in time order (t_ns non-decreasing across "
+                                         "batches)")]
+    dropped: Annotated[_Int, _f("[-] frames not recorded since the previous batch (buffer "
+                                "full)")] = 0
+
+
 # -------------------------------------------------------------------------------- time, frames
 class Clock(msgspec.Struct, **_STRUCT):
     """Simulation time (key ``clock``, the twin in lockstep), ``mwomr.Clock``."""
@@ -314,6 +344,7 @@ SCHEMA_NAMES: dict[type[msgspec.Struct], str] = {
     Clock: "mwomr.Clock",
     NodeStatus: "mwomr.NodeStatus",
     TrialControl: "mwomr.TrialControl",
+    CanFrames: "mwomr.CanFrames",
 }
 
 MESSAGE_TYPES: tuple[type[msgspec.Struct], ...] = tuple(SCHEMA_NAMES)

@@ -15,6 +15,10 @@ Wiring::
                                   the twin marks the end of a step's sensor data
                 status/bridge     NodeStatus: bus and MCU errors in decode_errors ("bus:..."),
                                   deadman trips in deadline_misses, MCU faults in reason
+                bridge/can        CanFrames, with --can-record (plant.bridge.can_record): every
+                                  CAN frame sent and received, in batches every 50 ms, at each
+                                  trial control message, after a trial's last command and at
+                                  shutdown (mwomr_hil.bridge.can_record)
 
 Frames are received on an I/O thread (receive, publish, deadman, heartbeat, reopen); the
 command handler runs on the node thread. On SIGINT/SIGTERM the bridge commands zero first.
@@ -32,15 +36,16 @@ import zenoh
 
 from ..bridge import core
 from ..bridge.backend import open_backend
+from ..bridge.can_record import CanFrameRecorder
 from ..bridge.core import Bridge, BridgeConfig
 from ..bridge.errors import BridgeError
 from ..bridge.profiles import load_profile
 from ..bridge.protocol import HOST
-from ..bridge.settings import TransportSettings
+from ..bridge.settings import SettingsError, TransportSettings
 from ..msgs import keys
 from ..msgs.codec import ns_to_time, time_to_ns
 from ..experiment.spec import TrialSpec
-from ..msgs.types import (AppliedCommand, Clock, Imu, TrialControl, WheelCommand,
+from ..msgs.types import (AppliedCommand, CanFrames, Clock, Imu, TrialControl, WheelCommand,
                           WheelEncoders)
 from .device_cli import DEVICE_ERRORS, add_device_arguments, device_main
 from .runtime import (LOG_ERROR, LOG_INFO, LOG_WARNING, Node, ZenohOptions, now_ns,
@@ -57,9 +62,17 @@ class BridgeNode(Node):
     EXPRESS = frozenset({keys.ENCODERS, keys.IMU, keys.APPLIED, keys.CLOCK})
 
     def __init__(self, session: zenoh.Session, robot: str, bridge: Bridge, *,
-                 trials: dict[str, TrialSpec] | None = None, **kw: Any) -> None:
+                 trials: dict[str, TrialSpec] | None = None,
+                 can_record: CanFrameRecorder | None = None, **kw: Any) -> None:
         super().__init__(session, robot, **kw)
         self.bridge = bridge
+        #: --can-record: the frames' recorder, publishing on bridge/can (not in PUBLISHES:
+        #: declared only when on)
+        self.can_record = can_record
+        self._can: threading.Thread | None = None
+        if can_record is not None:
+            self.add_output(keys.BRIDGE_CAN)
+            can_record.sink = self._put_can
         self.trials = trials or {}
         self._spec: TrialSpec | None = None
         self._applied_lock = threading.Lock()
@@ -77,6 +90,10 @@ class BridgeNode(Node):
         if self._io is None:
             self._io = threading.Thread(target=self._io_loop, name="bridge-io", daemon=True)
             self._io.start()
+            if self.can_record is not None:
+                self._can = threading.Thread(target=self._can_loop, name="bridge-can",
+                                             daemon=True)
+                self._can.start()
             b = self.bridge
             self.log(LOG_INFO, f"bridge up: {b.backend.name} {b.backend.health()}, profile "
                                f"{b.profile.name} ({b.profile.source}), deadman "
@@ -85,12 +102,15 @@ class BridgeNode(Node):
 
     def close(self) -> None:
         self._io_stop.set()
-        if self._io is not None:
-            self._io.join(2.0)
+        for t in (self._io, self._can):
+            if t is not None:
+                t.join(2.0)
         try:
             self.bridge.shutdown()  # zero first, then STOPPING, then close the bus
         except BridgeError as exc:
             self.logger.warning("bridge shutdown: %s", exc)
+        if self.can_record is not None:
+            self.can_record.close()  # the last frames (the zero, STOPPING), while Zenoh is up
         super().close()
 
     def _io_loop(self) -> None:
@@ -99,6 +119,24 @@ class BridgeNode(Node):
         except Exception as exc:  # never die silently: the node reports and stops
             self.logger.exception("bridge I/O loop failed")
             self._post(lambda _: self.set_state("faulted", f"bridge I/O loop: {exc!r}"))
+
+    def _can_loop(self) -> None:
+        """Hand the recorded frames over every period (CanFrameRecorder.poll)."""
+        rec = self.can_record
+        assert rec is not None
+        while not self._io_stop.wait(rec.period_ns / 4e9):
+            try:
+                rec.poll()
+            except Exception:  # a closed session at shutdown: close() flushes the rest
+                self.logger.exception("bridge: publishing CAN frames failed")
+
+    def _put_can(self, batch: CanFrames) -> None:
+        """The recorder's sink (called serialised, from one thread at a time)."""
+        self.out[keys.BRIDGE_CAN].put(batch)
+
+    def _flush_can(self) -> None:
+        if self.can_record is not None:
+            self.can_record.flush()
 
     def _post(self, fn: Any) -> None:
         """Run ``fn(None)`` on the node thread (the runtime's inbox)."""
@@ -163,8 +201,13 @@ class BridgeNode(Node):
         self._last_cmd = (msg.seq, stamp, arrival_ns)
         self.bridge.command(msg.u, stamp_ns=stamp)
         self._publish_applied(msg.timestamp, self.bridge.last_command)
+        spec, epoch = self._spec, self.bridge.config.epoch_ns
+        if (self.can_record is not None and spec is not None and epoch
+                and (stamp - epoch) // spec.control_period_ns >= spec.n_steps - 1):
+            self._flush_can()  # the trial's last command: its frames before the trial ends
 
     def on_trial_control(self, msg: TrialControl, arrival_ns: int) -> None:
+        self._flush_can()  # a batch ends at each trial boundary (the MCAP of each trial)
         if msg.epoch_ns and msg.command in ("prepare", "start"):
             self.bridge.config = replace(self.bridge.config, epoch_ns=msg.epoch_ns)
         if msg.command == "prepare":
@@ -178,6 +221,10 @@ class BridgeNode(Node):
         elif msg.command == "stop" and msg.trial == self.trial:
             self._spec = None
             self.set_state("idle")
+
+    def status_counters(self) -> dict[str, int]:
+        """With --can-record: frames recorded, batches published, frames dropped."""
+        return self.can_record.health() if self.can_record is not None else {}
 
     def publish_status(self) -> None:
         b = self.bridge
@@ -202,6 +249,9 @@ class BridgeNode(Node):
 # ------------------------------------------------------------------------------- process
 def build_bridge(settings: TransportSettings) -> Bridge:
     """Open the backend and build the bridge core from settings (raises BridgeError)."""
+    if settings.can_record and settings.backend != "can":
+        raise SettingsError(f"--can-record records CAN frames; the {settings.backend} backend "
+                            "has none: drop --can-record, or use --backend can")
     profile = load_profile(settings.profile)
     backend = open_backend(settings.backend, role=HOST, **settings.backend_kwargs())
     stamps = "mcu" if settings.stamps == "mcu" else "host"
@@ -209,13 +259,27 @@ def build_bridge(settings: TransportSettings) -> Bridge:
                                                  stamp_mode=stamps))
 
 
+def attach_can_recorder(bridge: Bridge) -> CanFrameRecorder:
+    """A :class:`CanFrameRecorder` fed by ``bridge``'s CAN backend (``--can-record``)."""
+    backend = bridge.backend
+    add = getattr(backend, "add_listener", None)
+    if add is None:
+        raise SettingsError(f"--can-record: the {backend.name} backend hands over no CAN "
+                            "frames (use --backend can)")
+    rec = CanFrameRecorder(str(getattr(backend, "channel_info", "")), bridge.protocol)
+    add(rec)
+    return rec
+
+
 def run(settings: TransportSettings, zopts: ZenohOptions, robot: str = "mwomr0",
         name: str | None = None, parent_pid: int | None = None,
         trials: dict[str, TrialSpec] | None = None) -> int:
     bridge = build_bridge(settings)
     try:
+        rec = attach_can_recorder(bridge) if settings.can_record else None
         return run_node_process(lambda s: BridgeNode(s, robot, bridge, name=name,
-                                                     parent_pid=parent_pid, trials=trials),
+                                                     parent_pid=parent_pid, trials=trials,
+                                                     can_record=rec),
                                 zopts)
     finally:
         bridge.shutdown()

@@ -63,6 +63,9 @@ KEY_OWNERS: dict[str, tuple[str, ...]] = {
     "state/**": ("estimator",),  # state/estimate
     "ref/**": ("controller",),  # reference the controller tracked
     "trial/**": ("manager",),  # trial/control: prepare / start / stop
+    # bridge/can: the bridge's CAN frames (--can-record); 'twin' too, whose identity the
+    # bridge child of the twin behind the bridge uses (mcu_emulator_node.bridge_zenoh_options)
+    "bridge/**": ("twin", "bridge"),
 }
 
 #: key sets any known identity may put on (status and health, diagnostics, logs and the
