@@ -45,6 +45,7 @@ from mwomr_hil.experiment.recorder import read_trial
 from mwomr_hil.experiment.report import build_report
 from mwomr_hil.experiment.runner import run_trial_inprocess
 from mwomr_hil.msgs import keys
+from mwomr_hil.msgs.types import VERSION
 from mwomr_hil.security.testing import make_pki
 from netns import require_netns, veth_pair
 
@@ -177,5 +178,5 @@ def test_secure_lockstep_trial_across_hosts_equals_one_host(tmp_path: Path) -> N
     for node_name, h in hosts.items():
         assert h["samples"] >= 1 and h["latency_ns"] > 0, (node_name, h)
         assert abs(h["offset_ns"]) <= h["error_bound_ns"], (node_name, h)  # same clock: 0
-        assert h["msgs_version"] == 1
+        assert h["msgs_version"] == VERSION  # this build's message set
     assert "## Hosts" in (out / "report.md").read_text()
