@@ -340,3 +340,22 @@ def test_faulted_trial_over_zenoh_equals_in_process(tmp_path: Path) -> None:
     assert res.meta["fault_counters"] == fc
     assert (fc["fault.commands_lost"], fc["fault.supply_sag_steps"], fc["fault.lidar_dropped"],
             fc["fault.motor_gain_steps"]) == (30, 40, 6, 100)
+
+
+def test_twin_behind_the_can_bridge_reports_fault_counters(tmp_path: Path) -> None:
+    """plant.via: can (the twin behind the emulated motor board): the emulator node, named
+    twin, reports what the faults did too. By hand: the board steps the twin once per physics
+    step (1 kHz), so a 0.5 s supply sag is 500 steps; the 10 Hz scans at 0.3 .. 0.8 s are 6."""
+    p = tmp_path / "vc.yaml"
+    p.write_text(_yaml("    - {type: supply_sag, u_max: 2.0, start_s: 0.5, end_s: 1.0}\n"
+                       "    - {type: sensor_blackout, sensor: lidar, start_s: 0.3, end_s: 0.9}")
+                 .replace("duration_s: 4", "duration_s: 2").replace("  type: twin\n",
+                                                                    "  type: twin\n  via: can\n")
+                 + f"robot_id: vc{abs(hash(str(tmp_path))) % 10 ** 6}\n")
+    r = subprocess.run([sys.executable, "-m", "mwomr_hil.cli", "run", str(p), "--no-figures",
+                        "--out", str(tmp_path / "out")], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    import json
+    (t,) = json.loads((tmp_path / "out" / "report.json").read_text())["trials"]
+    assert t["fault_counters"] == {"fault.supply_sag_steps": 500, "fault.lidar_dropped": 6}
