@@ -65,6 +65,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import yaml
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
@@ -929,6 +930,39 @@ def _cross_checks(ctx: _Ctx, doc: Any) -> None:
         seen[tname] = i
 
 
+def _reference_warnings(trajectory: Any, robot: RobotParams, plant: PlantSpec,
+                        doc: dict[str, Any]) -> list[str]:
+    """What the reference asks of the actuators: the nominal feedforward voltage (Eq. 19
+    inverted, no disturbance: ``u = g+(phi)(Pddot_d - A Pdot_d)``) over the trial at the
+    control rate. Above u_max the reference cannot be followed even without disturbances;
+    above 80 % little is left for the feedback (the start transient is not counted)."""
+    from ..model.dynamics import feedforward_u
+    duration = doc.get("duration_s", TrialSpec.duration_s)
+    rate = doc.get("control_rate_hz", TrialSpec.control_rate_hz)
+    if not (_ok(duration) and _ok(rate)) or duration * rate > 2e5:
+        return []
+    t = np.arange(int(round(duration * rate)) + 1) / rate
+    p, v, a = trajectory.sample_many(t)
+    u = np.abs(feedforward_u(p[:, 2], v, a, robot))
+    if not np.all(np.isfinite(u)):
+        return ["trajectory: the reference's feedforward voltage is not finite somewhere: "
+                "check its derivatives"]
+    u_max = float(robot.u_max if plant.u_max is None else plant.u_max)
+    k = int(np.argmax(u.max(axis=1)))
+    w = int(np.argmax(u[k]))
+    peak = float(u[k, w])
+    where = f"{peak:.2f} V on wheel {w + 1} at t = {float(t[k]):.2f} s"
+    if peak > u_max:
+        return [f"trajectory: following it needs {where} with the nominal model and no "
+                f"disturbance (Eq. 19 inverted), beyond u_max = {_fmt(u_max)} V: it cannot be "
+                f"tracked; slow it down (period_s, duration_s, speed_m_s) or make it smaller"]
+    if peak > 0.8 * u_max:
+        return [f"trajectory: following it needs up to {where} ({peak / u_max:.0%} of "
+                f"u_max = {_fmt(u_max)} V) before any disturbance: little is left for the "
+                f"controller"]
+    return []
+
+
 def _fault_windows(ctx: _Ctx, plant: PlantSpec, doc: dict[str, Any], taken: set[str]
                    ) -> tuple[MetricWindow, ...]:
     """Check ``plant.faults`` against the plant (mwomr_hil.plant.faults) and the trial, and
@@ -1013,7 +1047,7 @@ def _build(ctx: _Ctx, doc: dict[str, Any], raw: dict[str, Any]) -> ExperimentSpe
         pass
     except ValueError as exc:
         ctx.err_at("plant.disturbances" if pl["disturbances"] else "plant", str(exc))
-    all_warnings: list[str] = []
+    all_warnings: list[str] = list(_reference_warnings(trajectory, robot, plant, doc))
     common = {k: doc[k] for k in ("control_rate_hz", "physics_rate_hz", "duration_s", "mode",
                                   "feedback", "estimator", "timeouts", "robot_id") if k in doc}
     trials = []

@@ -44,3 +44,19 @@ def wheel_accel(omega: np.ndarray, u: np.ndarray, J: np.ndarray | float, b: np.n
                 delta: np.ndarray | float, Km: np.ndarray | float) -> np.ndarray:
     """Eq. (10) per wheel: ``J omegadot + b omega + delta = Km u``."""
     return (np.multiply(Km, u) - np.multiply(b, omega) - delta) / J
+
+
+def feedforward_u(theta: np.ndarray, pdot: np.ndarray, pddot: np.ndarray,
+                  p: RobotParams = PAPER) -> np.ndarray:
+    """Eq. (19) inverted without disturbance: the wheel voltages ``u = g+(phi) (Pddot - A
+    Pdot)``, ``phi = theta + pi/4``, that make the nominal model follow a reference exactly.
+    ``theta`` (N,), ``pdot`` and ``pddot`` (N, 3) -> (N, 4) [V]. What a reference asks of the
+    actuators before any disturbance or error: beyond ``u_max`` it cannot be followed."""
+    theta = np.asarray(theta, dtype=float).reshape(-1)
+    pdot = np.asarray(pdot, dtype=float).reshape(-1, 3)
+    pddot = np.asarray(pddot, dtype=float).reshape(-1, 3)
+    out = np.empty((theta.shape[0], 4))
+    for i in range(theta.shape[0]):
+        out[i] = g_pinv(float(theta[i]) + np.pi / 4.0, p) @ (
+            pddot[i] - A_matrix(float(pdot[i, 2]), p) @ pdot[i])
+    return out
