@@ -23,11 +23,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(tmp_path: Path, via: str, mode: str = "lockstep", duration: float = 4.0,
-         estimator: dict | None = None) -> dict:
+         estimator: dict | None = None, slack: bool = False) -> dict:
     exp = yaml.safe_load((ROOT / "experiments" / "paper_lemniscate.yaml").read_text())
     exp["name"] = f"lemniscate-{via}"
     exp["plant"]["via"] = via
     exp["mode"] = mode
+    if slack:  # real time on a shared machine: watchdogs far beyond any scheduling hiccup
+        exp["plant"]["bridge"] = {"deadman_s": 1.0, "watchdog_s": 2.0}
+        exp["timeouts"] = {"deadman_s": 1.0}
     tag = f"{via}-{mode}"
     if estimator is not None:
         exp["estimator"] = estimator
@@ -69,8 +72,11 @@ def test_lemniscate_behind_the_bridge_matches_the_direct_twin(tmp_path: Path) ->
 
 def test_realtime_trial_behind_the_bridge_runs_every_step(tmp_path: Path) -> None:
     """Real time: the emulated MCU samples on the wall clock (epoch + k Ts), the bridge
-    forwards, the controller answers; no deadman, no watchdog, every step applied."""
-    t = _run(tmp_path, "can", mode="realtime", duration=2.0)
+    forwards, the controller answers; no deadman, no watchdog, every step applied. The
+    watchdogs are set to 1-2 s here (defaults 80 / 200 ms): what is tested is the real-time
+    pipeline, not this shared machine's latency (with the defaults a load of ~4 tripped the
+    MCU's 200 ms watchdog; latency is measured by bench/bench_bridge.py)."""
+    t = _run(tmp_path, "can", mode="realtime", duration=2.0, slack=True)
     assert t["samples"] == 200
     with open(t["mcap"], "rb") as fh:
         status = [json.loads(m.data) for _, ch, m in make_reader(fh).iter_messages(
