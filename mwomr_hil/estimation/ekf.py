@@ -54,6 +54,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .sym3 import inv_sym3
+
 __all__ = ["EkfConfig", "Ekf", "Estimate", "UpdateResult", "chi2_quantile", "STATE_NAMES",
            "ODOM_ROWS", "POSE_ROWS"]
 
@@ -132,13 +134,8 @@ def _inv_spd(S: np.ndarray) -> np.ndarray | None:
     n = S.shape[0]
     if n == 3:
         (a, b, c), (_, e, f), (_, _, i) = S.tolist()
-        A, B, C = e * i - f * f, c * f - b * i, b * f - c * e
-        det = a * A + b * B + c * C
-        if not (det != 0.0 and math.isfinite(det)):
-            return None
-        r = 1.0 / det
-        E, F, I = a * i - c * c, b * c - a * f, a * e - b * b
-        return np.array([[A * r, B * r, C * r], [B * r, E * r, F * r], [C * r, F * r, I * r]])
+        m = inv_sym3(a, b, c, e, f, i)
+        return None if m is None else np.array(m)
     if n == 1:
         v = float(S[0, 0])
         return np.array([[1.0 / v]]) if v != 0.0 and math.isfinite(v) else None
@@ -164,13 +161,7 @@ def _inv_small(A: list[list[float]]) -> list[list[float]] | None:
         r = 1.0 / det
         return [[d * r, -b * r], [-b * r, a * r]]
     (a, b, c), (_, e, f), (_, _, i) = A
-    A_, B, C = e * i - f * f, c * f - b * i, b * f - c * e
-    det = a * A_ + b * B + c * C
-    if not (det != 0.0 and math.isfinite(det)):
-        return None
-    r = 1.0 / det
-    E, F, I = a * i - c * c, b * c - a * f, a * e - b * b
-    return [[A_ * r, B * r, C * r], [B * r, E * r, F * r], [C * r, F * r, I * r]]
+    return inv_sym3(a, b, c, e, f, i)
 
 
 def _positive_definite(A: list[list[float]]) -> bool:
@@ -658,16 +649,10 @@ class Ekf:
         sg = Sl[no][no]
         if no == 3:  # unrolled: the usual case
             (s00, s01, s02, o0), (_, s11, s12, o1), (_, _, s22, o2), _ = Sl
-            c00, c01, c02 = s11 * s22 - s12 * s12, s02 * s12 - s01 * s22, s01 * s12 - s02 * s11
-            det = s00 * c00 + s01 * c01 + s02 * c02
-            if not (det != 0.0 and math.isfinite(det) and sg > 0.0):
+            A = inv_sym3(s00, s01, s02, s11, s12, s22)  # S_oo^-1 (adjugate)
+            if A is None or not sg > 0.0:
                 return UpdateResult("invalid", parts=("invalid", "invalid"))
-            rd = 1.0 / det
-            a00, a01, a02 = c00 * rd, c01 * rd, c02 * rd  # S_oo^-1 (adjugate)
-            a11 = (s00 * s22 - s02 * s02) * rd
-            a12 = (s01 * s02 - s00 * s12) * rd
-            a22 = (s00 * s11 - s01 * s01) * rd
-            A = [[a00, a01, a02], [a01, a11, a12], [a02, a12, a22]]
+            (a00, a01, a02), (_, a11, a12), (_, _, a22) = A
             n0, n1, n2, ng = nu
             d2o = (a00 * n0 * n0 + a11 * n1 * n1 + a22 * n2 * n2
                    + 2.0 * (a01 * n0 * n1 + a02 * n0 * n2 + a12 * n1 * n2))

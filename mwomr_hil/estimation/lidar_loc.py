@@ -38,6 +38,7 @@ from typing import Any, Mapping, Protocol, Sequence
 import numpy as np
 
 from ..plant.sensors import RoomMap, SensorConfigError, _dataclass_from
+from .sym3 import adj3, inv_sym3
 
 __all__ = ["LocalizerConfig", "ScanFit", "LidarLocalizer", "ScanLike", "scan_to_body_points",
            "REJECT_CODES"]
@@ -143,26 +144,21 @@ def _solve3l(H: Sequence[Sequence[float]], g: Sequence[float]
     several microseconds of overhead); None if singular."""
     (a, b, c), (_, e, f), (_, _, i) = H
     g0, g1, g2 = g
-    A, B, C = e * i - f * f, c * f - b * i, b * f - c * e
-    det = a * A + b * B + c * C
-    if not (det != 0.0 and math.isfinite(det)):
+    adj = adj3(a, b, c, e, f, i)
+    if adj is None:
         return None
-    E, F, I = a * i - c * c, b * c - a * f, a * e - b * b
+    det, A, B, C, E, F, I = adj  # noqa: E741
     r = 1.0 / det
     return ((A * g0 + B * g1 + C * g2) * r, (B * g0 + E * g1 + F * g2) * r,
             (C * g0 + F * g1 + I * g2) * r)
 
 
 def _inv3(H: np.ndarray) -> np.ndarray | None:
-    """Inverse of a symmetric 3x3 (adjugate); None if singular or not finite."""
+    """Inverse of a symmetric 3x3 (adjugate, :func:`.sym3.inv_sym3`); None if singular or
+    not finite."""
     (a, b, c), (_, e, f), (_, _, i) = H.tolist()
-    A, B, C = e * i - f * f, c * f - b * i, b * f - c * e
-    det = a * A + b * B + c * C
-    if not (det != 0.0 and math.isfinite(det)):
-        return None
-    E, F, I = a * i - c * c, b * c - a * f, a * e - b * b
-    r = 1.0 / det
-    return np.array([[A * r, B * r, C * r], [B * r, E * r, F * r], [C * r, F * r, I * r]])
+    m = inv_sym3(a, b, c, e, f, i)
+    return None if m is None else np.array(m)
 
 
 def _min_eig3(H: np.ndarray) -> float:
