@@ -149,7 +149,7 @@ class McuEmulatorNode(TrialNode):
             except TypeError:
                 sensors.reset(0)
         robot = EmulatedRobot(twin, sensors)
-        self._fault_src = (twin, sensors)  # what the injected faults did: status counters
+        self.fault_source = (twin, sensors)  # status counters (per physics step here)
         cfg = McuConfig(sample_period_ns=period, watchdog_s=self.settings.watchdog_s,
                         mode=trial.mode, clock="sim",
                         lockstep_timeout_s=timeout(trial, "lockstep_s"))
@@ -166,13 +166,6 @@ class McuEmulatorNode(TrialNode):
 
     def stop_trial(self, reason: str) -> None:
         self._trial_stop.set()
-
-    def status_counters(self) -> dict[str, int]:
-        """What the trial's injected faults did (``fault.*``, as the direct twin reports;
-        behind the board they act per physics step, so the counts are per physics step)."""
-        from ..plant.faults import fault_counters
-        src = getattr(self, "_fault_src", None)
-        return fault_counters(*src) if src is not None else {}
 
     def on_bridge_status(self, msg: NodeStatus, arrival_ns: int) -> None:
         if self.state == "running" and msg.state == "faulted":

@@ -42,7 +42,17 @@ class TrialNode(Node):
         self.spec: TrialSpec | None = None
         self.epoch_ns = 0
         self._digests = {name: trial_digest(t) for name, t in trials.items()}
+        #: a plant node's (twin, sensor models) of the last prepared trial: what its injected
+        #: faults did goes into the status counters, also after the trial (the report)
+        self.fault_source: tuple[Any, Any] | None = None
         super().__init__(session, robot, **kw)
+
+    def status_counters(self) -> dict[str, int]:
+        """What the injected faults of the last trial did (``fault.*``; {} without)."""
+        if self.fault_source is None:
+            return {}
+        from ..plant.faults import fault_counters
+        return fault_counters(*self.fault_source)
 
     @property
     def active(self) -> bool:

@@ -71,8 +71,8 @@ class TwinNode(TrialNode):
         if trial.mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode = {trial.mode!r}: choose 'lockstep' or 'realtime'")
         self.twin = build_twin(trial)
-        self._fault_counts: dict[str, int] = {}
         self.sensors = make_sensors(trial)
+        self.fault_source = (self.twin, self.sensors)
         self.sensors.reset(self.twin)
         self.period_ns = trial.control_period_ns
         self.n_steps = trial.n_steps
@@ -96,18 +96,8 @@ class TwinNode(TrialNode):
             self._lockstep_next()
 
     def stop_trial(self, reason: str) -> None:
-        from ..plant.faults import fault_counters
-        if self.twin is not None:  # kept for the final status (the report's fault counters)
-            self._fault_counts = fault_counters(self.twin, self.sensors)
         self.twin = None
         self._await = None
-
-    def status_counters(self) -> dict[str, int]:
-        """What the trial's injected faults did (``fault.*``; {} without faults)."""
-        from ..plant.faults import fault_counters
-        if self.twin is not None:
-            return fault_counters(self.twin, self.sensors)
-        return dict(getattr(self, "_fault_counts", {}))
 
     # ------------------------------------------------------------------------------ inputs
     def on_command(self, msg: WheelCommand, arrival_ns: int) -> None:
