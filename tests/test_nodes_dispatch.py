@@ -6,9 +6,11 @@ loopback; no timing thresholds (the speed itself is measured by bench/, not asse
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import threading
 from pathlib import Path
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -53,32 +55,11 @@ def _cmd(seq: int) -> bytes:
                                u=[float(seq), 0.0, 0.0, 0.0]))
 
 
-def test_direct_handler_runs_in_the_zenoh_thread_counted_and_in_order() -> None:
-    robot = robot_id()
-    ep = endpoint()
-    with isolated(listen=ep).open() as s1, isolated(connect=(ep,)).open() as s2:
-        with _Direct(s1, robot) as node:
-            pub = s2.declare_publisher(keys.Keys(robot).key(keys.CMD))
-            wait_until(lambda: (pub.put(_cmd(0)) or True) and len(node.got) > 0, 10,
-                       "the first command through (zenoh drops the first ms after a match)")
-            for i in range(1, 201):
-                pub.put(_cmd(i))
-            # nobody calls spin_once: the handler runs in the Zenoh callback
-            wait_until(lambda: len([m for m, _ in node.got if m.seq > 0]) == 200, 10,
-                       "every command handled")
-            seqs = [m.seq for m, _ in node.got if m.seq > 0]
-            assert seqs == list(range(1, 201))  # in publisher order
-            assert {tid for _, tid in node.got} != {threading.get_ident()}
-            assert node.msgs_in[keys.CMD] == len(node.got)
-            # a non-direct key still goes through the node thread
-            apub = s2.declare_publisher(keys.Keys(robot).key(keys.APPLIED))
-            payload = encode(AppliedCommand(timestamp=ns_to_time(1), seq=0, u=[0.0] * 4,
-                                            cmd_seq=0, cmd_latency_ns=0))
-            wait_until(lambda: (apub.put(payload) or True) and node.spin_once(0.05)
-                       and len(node.queued) > 0, 10, "the queued message")
-
-
-def test_direct_handler_exception_surfaces_on_the_node_thread() -> None:
+@contextlib.contextmanager
+def _direct_node() -> Iterator[tuple[_Direct, Any, zenoh.Session, str]]:
+    """A _Direct node on one session and a command publisher on another, connected, with
+    the first command through (zenoh drops the first ms after a match): (node, publisher,
+    the publisher's session, robot id)."""
     robot = robot_id()
     ep = endpoint()
     with isolated(listen=ep).open() as s1, isolated(connect=(ep,)).open() as s2:
@@ -86,10 +67,34 @@ def test_direct_handler_exception_surfaces_on_the_node_thread() -> None:
             pub = s2.declare_publisher(keys.Keys(robot).key(keys.CMD))
             wait_until(lambda: (pub.put(_cmd(0)) or True) and len(node.got) > 0, 10,
                        "the first command through")
-            node.fail = True
-            pub.put(_cmd(1))
-            with pytest.raises(RuntimeError, match="failed on purpose"):
-                wait_until(lambda: node.spin_once(0.05) and False, 10, "the re-raised error")
+            yield node, pub, s2, robot
+
+
+def test_direct_handler_runs_in_the_zenoh_thread_counted_and_in_order() -> None:
+    with _direct_node() as (node, pub, s2, robot):
+        for i in range(1, 201):
+            pub.put(_cmd(i))
+        # nobody calls spin_once: the handler runs in the Zenoh callback
+        wait_until(lambda: len([m for m, _ in node.got if m.seq > 0]) == 200, 10,
+                   "every command handled")
+        seqs = [m.seq for m, _ in node.got if m.seq > 0]
+        assert seqs == list(range(1, 201))  # in publisher order
+        assert {tid for _, tid in node.got} != {threading.get_ident()}
+        assert node.msgs_in[keys.CMD] == len(node.got)
+        # a non-direct key still goes through the node thread
+        apub = s2.declare_publisher(keys.Keys(robot).key(keys.APPLIED))
+        payload = encode(AppliedCommand(timestamp=ns_to_time(1), seq=0, u=[0.0] * 4,
+                                        cmd_seq=0, cmd_latency_ns=0))
+        wait_until(lambda: (apub.put(payload) or True) and node.spin_once(0.05)
+                   and len(node.queued) > 0, 10, "the queued message")
+
+
+def test_direct_handler_exception_surfaces_on_the_node_thread() -> None:
+    with _direct_node() as (node, pub, _, _robot):
+        node.fail = True
+        pub.put(_cmd(1))
+        with pytest.raises(RuntimeError, match="failed on purpose"):
+            wait_until(lambda: node.spin_once(0.05) and False, 10, "the re-raised error")
 
 
 def test_batch_publishes_in_order_with_consecutive_seq_after_the_block() -> None:
