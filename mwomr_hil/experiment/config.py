@@ -933,15 +933,18 @@ def _cross_checks(ctx: _Ctx, doc: Any) -> None:
 def _reference_warnings(trajectory: Any, robot: RobotParams, plant: PlantSpec,
                         doc: dict[str, Any]) -> list[str]:
     """What the reference asks of the actuators: the nominal feedforward voltage (Eq. 19
-    inverted, no disturbance: ``u = g+(phi)(Pddot_d - A Pdot_d)``) over the trial at the
-    control rate. Above u_max the reference cannot be followed even without disturbances;
-    above 80 % little is left for the feedback (the start transient is not counted)."""
+    inverted, no disturbance: ``u = g+(phi)(Pddot_d - A Pdot_d)``) over the trial, sampled
+    at the control rate up to 100 Hz (the references are smooth; at most 20000 samples, so a
+    long or 1 kHz trial costs the loader no more). Above u_max the reference cannot be
+    followed even without disturbances; above 80 % little is left for the feedback (the
+    start transient is not counted)."""
     from ..model.dynamics import feedforward_u
     duration = doc.get("duration_s", TrialSpec.duration_s)
     rate = doc.get("control_rate_hz", TrialSpec.control_rate_hz)
-    if not (_ok(duration) and _ok(rate)) or duration * rate > 2e5:
+    if not (_ok(duration) and _ok(rate)):
         return []
-    t = np.arange(int(round(duration * rate)) + 1) / rate
+    n = int(min(duration * min(rate, 100.0), 20000)) + 1
+    t = np.linspace(0.0, duration, n)
     p, v, a = trajectory.sample_many(t)
     u = np.abs(feedforward_u(p[:, 2], v, a, robot))
     if not np.all(np.isfinite(u)):
