@@ -39,6 +39,11 @@ _ZERO4 = (0.0, 0.0, 0.0, 0.0)
 _CHUNK_STEPS = 2048
 
 
+def _check_len(u_cmd: Sequence[float]) -> None:
+    if len(u_cmd) != 4:
+        raise ValueError(f"u_cmd has {len(u_cmd)} elements: expected 4 voltages (wheels 1..4)")
+
+
 def _vec4(name: str, v: Any) -> tuple[float, float, float, float]:
     try:
         arr = np.asarray(v, dtype=float).reshape(-1)
@@ -241,8 +246,7 @@ class Twin:
     def limit(self, u_cmd: Sequence[float], u_max: float | None = None
               ) -> tuple[float, float, float, float]:
         """Actuator: clip to ``[-u_max, u_max]``, non-finite -> 0 V (both counted)."""
-        if len(u_cmd) != 4:
-            raise ValueError(f"u_cmd has {len(u_cmd)} elements: expected 4 voltages (wheels 1..4)")
+        _check_len(u_cmd)
         um = self.u_max if u_max is None else u_max
         out = []
         for v in u_cmd:
@@ -270,9 +274,7 @@ class Twin:
             raise ValueError(f"dt_ns = {dt_ns}: must be >= 0")
         af = self.faults
         if af:  # injected faults: the command link, the supply, the motors' torque
-            if len(u_cmd) != 4:
-                raise ValueError(f"u_cmd has {len(u_cmd)} elements: expected 4 voltages "
-                                 f"(wheels 1..4)")
+            _check_len(u_cmd)  # before the link holds it
             u_cmd = af.link(self._t_ns, tuple(u_cmd))
             um, self._gain = af.limit_and_gain(self._t_ns, self.u_max)
             u = self.limit(u_cmd, um)
