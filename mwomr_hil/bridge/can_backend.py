@@ -44,6 +44,12 @@ class CanBackend(DriverBackend):
 
     name = "can"
 
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self._added: list[can.Listener] = []  # add_listener; kept across reopen
+        self._logger_kept: Any = None  # the --can-log writer, kept across reopen
+        self._bad_in_a_row = 0  # receive errors in a row (a run of them: reopen)
+        super().__init__(*args, **kwargs)  # opens the bus
+
     def _open_internal(self) -> None:
         kw = dict(self._kwargs)
         self.log_file: str | None = kw.pop("log_file", None)
@@ -56,7 +62,7 @@ class CanBackend(DriverBackend):
                 f"cannot open CAN bus {bus_kw or '(python-can configuration)'}: {exc}. "
                 f"Check interface/channel/bitrate (python-can docs, 'Configuration')") from exc
         self._logger: Any = None
-        if self.log_file and getattr(self, "_logger_kept", None) is None:
+        if self.log_file and self._logger_kept is None:
             try:
                 self._logger_kept = can.Logger(self.log_file)
             except Exception as exc:
@@ -64,7 +70,7 @@ class CanBackend(DriverBackend):
                 raise BackendInitializationError(
                     f"cannot open CAN log {self.log_file!r}: {exc} (python-can writes .blf, "
                     f".asc, .log, .csv, .trc ...)") from exc
-        self._logger = getattr(self, "_logger_kept", None)
+        self._logger = self._logger_kept
         info = str(getattr(self.bus, "channel_info", "unknown"))
         if info in ("", "unknown"):
             info = ":".join(str(bus_kw[k]) for k in ("interface", "channel", "port")
@@ -74,7 +80,7 @@ class CanBackend(DriverBackend):
     def _send_internal(self, frame: Frame) -> None:
         msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
                           is_extended_id=False, timestamp=time.time(), is_rx=False)
-        for listener in getattr(self, "_added", ()):  # before the bus has it: causal order
+        for listener in self._added:  # before the bus has it: causal order
             listener.on_message_received(msg)
         try:
             self.bus.send(msg, timeout=0.05)
@@ -91,12 +97,12 @@ class CanBackend(DriverBackend):
         frame to send reaches it just *before* the bus (so a reply the listener gets later
         is later in its order; a failed send is in the bridge's ``send_error`` count), where
         the log gets it after. The caller stops it (:meth:`shutdown` stops only the log)."""
-        self._added: list[Any] = [*getattr(self, "_added", ()), listener]
+        self._added.append(listener)
 
     def _tap(self, msg: can.Message) -> None:
         if self._logger is not None:
             self._logger.on_message_received(msg)
-        for listener in getattr(self, "_added", ()):
+        for listener in self._added:
             listener.on_message_received(msg)
 
     @property
@@ -110,7 +116,7 @@ class CanBackend(DriverBackend):
         except can.CanError as exc:
             # one bad datagram / driver hiccup is counted; a run of them means the bus or
             # the adapter is gone, which the bridge recovers from by reopening
-            self._bad_in_a_row = getattr(self, "_bad_in_a_row", 0) + 1
+            self._bad_in_a_row += 1
             self._count("recv_error", str(exc))
             if self._bad_in_a_row >= MAX_BAD_IN_A_ROW:
                 self._bad_in_a_row = 0
@@ -140,7 +146,7 @@ class CanBackend(DriverBackend):
 
     def shutdown(self) -> None:
         super().shutdown()
-        logger = getattr(self, "_logger_kept", None)
+        logger = self._logger_kept
         if logger is not None:
             self._logger_kept = None
             self._logger = None
