@@ -36,6 +36,7 @@ from mwomr_hil.msgs import keys
 from mwomr_hil.msgs.codec import decode
 from mwomr_hil.msgs.types import SCHEMA_NAMES
 from mwomr_hil.nodes.controller import ControllerNode
+from mwomr_hil.nodes.runtime import unix_socket_dir
 from mwomr_hil.nodes.trials import load_trials
 
 from nodes_support import (Procs, endpoint, isolated, log_of, pid_alive, robot_id, wait_until,
@@ -261,8 +262,14 @@ def test_interrupted_run_leaves_no_process_behind(tmp_path: Path, procs: Procs,
         run.wait(timeout=10)
     # the nodes stop by themselves when their manager is gone (--parent-pid)
     wait_until(lambda: not any(pid_alive(p) for p in kids), 30, f"nodes {kids} to exit")
-    if how == "sigkill":  # what a killed manager cannot remove (its own socket)
-        shutil.rmtree(next(iter(sockets)), ignore_errors=True)
+    if how == "sigkill":  # a killed manager cannot remove its socket directory: the next
+        left = next(iter(sockets))  # run's (any new socket directory) sweeps it
+        assert os.path.isdir(left)
+        try:
+            with unix_socket_dir() as fresh:
+                assert fresh != left and not os.path.exists(left)
+        finally:
+            shutil.rmtree(left, ignore_errors=True)
 
 
 @pytest.mark.slow

@@ -22,9 +22,10 @@ import zenoh
 from mwomr_hil.msgs import keys
 from mwomr_hil.msgs.codec import decode, encode, ns_to_time
 from mwomr_hil.msgs.types import Log, NodeStatus, TrialControl, WheelCommand
-from mwomr_hil.nodes.runtime import (UNIX_PATH_MAX, Node, NodeError, ZenohOptions,
-                                     add_zenoh_arguments, free_tcp_port, loopback_mesh,
-                                     unix_endpoint, unix_socket_dir)
+from mwomr_hil.nodes.runtime import (OWNER_FILE, UNIX_PATH_MAX, Node, NodeError, ZenohOptions,
+                                     _boot_id, add_zenoh_arguments, free_tcp_port,
+                                     loopback_mesh, sweep_socket_dirs, unix_endpoint,
+                                     unix_socket_dir)
 from mwomr_hil.nodes.trials import load_trials, trial_digest
 
 from nodes_support import (Procs, endpoint, isolated, linked_sessions, log_of, robot_id,
@@ -134,6 +135,34 @@ def test_unix_socket_endpoints_and_their_directory() -> None:
     assert len(unix_endpoint(long_dir, "x").partition("/")[2]) == UNIX_PATH_MAX
     with pytest.raises(NodeError, match="longer than the 107 a socket address holds"):
         unix_endpoint(long_dir, "xy")
+
+
+def test_socket_dirs_of_dead_owners_are_swept_and_no_others(tmp_path: Path) -> None:
+    # a manager killed with SIGKILL leaves its directory: the next one removes it, but never a
+    # directory whose owner runs, has no owner file, or belongs to another host / boot
+    import socket
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # its PID names no process now (reuse within this test is not expected)
+    me = f"{socket.gethostname()} {{pid}} {_boot_id()}\n"
+    dirs = {}
+    for name, owner in [("dead", me.format(pid=dead.pid)), ("alive", me.format(pid=os.getpid())),
+                        ("other-host", f"elsewhere {dead.pid} {_boot_id()}\n"),
+                        ("other-boot", f"{socket.gethostname()} {dead.pid} x\n"),
+                        ("no-owner", None), ("garbled", "not an owner line\n")]:
+        d = tmp_path / f"mwomr-zenoh-{name}"
+        d.mkdir()
+        (d / "twin.sock").touch()
+        if owner is not None:
+            (d / OWNER_FILE).write_text(owner)
+        dirs[name] = d
+    (tmp_path / "mwomr-zenoh-file").write_text("a file, not a directory")
+    assert sweep_socket_dirs(str(tmp_path)) == [str(dirs["dead"])]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [f"mwomr-zenoh-{n}" for n in dirs if n != "dead"] + ["mwomr-zenoh-file"])
+    # unix_socket_dir writes its own owner file, which names this process
+    with unix_socket_dir() as d:
+        assert (Path(d) / OWNER_FILE).read_text() == me.format(pid=os.getpid())
+        assert d not in sweep_socket_dirs(os.path.dirname(d)) and os.path.isdir(d)
 
 
 def test_free_tcp_port_is_below_the_kernels_ephemeral_range() -> None:

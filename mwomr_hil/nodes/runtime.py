@@ -31,6 +31,7 @@ import logging
 import os
 import queue
 import signal
+import stat
 import sys
 import threading
 import time
@@ -721,20 +722,85 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
 UNIX_PATH_MAX = 107
 
 
+#: the file in a socket directory that names the process owning it (see :func:`unix_socket_dir`)
+OWNER_FILE = "owner"
+
+
+def _owner_alive(d: str) -> bool | None:
+    """Whether the process named by ``d``'s owner file still runs: True, False, or None when
+    that cannot be told (no readable owner file, another host's or namespace's process)."""
+    import socket
+    try:
+        host, pid_s, boot = open(os.path.join(d, OWNER_FILE), encoding="ascii").read().split()
+        pid = int(pid_s)
+    except (OSError, ValueError):
+        return None
+    if host != socket.gethostname() or boot != _boot_id():
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def _boot_id() -> str:
+    try:
+        return open("/proc/sys/kernel/random/boot_id", encoding="ascii").read().strip() or "-"
+    except OSError:
+        return "-"
+
+
+def sweep_socket_dirs(parent: str, prefix: str = "mwomr-zenoh-") -> list[str]:
+    """Remove the socket directories in ``parent`` whose owner process is gone (a manager or
+    bench killed with SIGKILL cannot remove its own); returns what was removed.
+
+    Only directories of this user, with an owner file naming a process of this host and boot
+    that no longer exists, are touched: one without an owner file, or whose owner runs, or
+    that another host (a shared /tmp) or another PID namespace wrote, is left alone."""
+    import shutil
+    removed: list[str] = []
+    try:
+        names = [n for n in os.listdir(parent) if n.startswith(prefix)]
+    except OSError:
+        return removed
+    uid = os.getuid()
+    for n in names:
+        d = os.path.join(parent, n)
+        try:
+            st = os.lstat(d)
+        except OSError:
+            continue
+        if not stat.S_ISDIR(st.st_mode) or st.st_uid != uid:
+            continue
+        if _owner_alive(d) is False:
+            shutil.rmtree(d, ignore_errors=True)
+            removed.append(d)
+    return removed
+
+
 @contextlib.contextmanager
 def unix_socket_dir(prefix: str = "mwomr-zenoh-") -> Iterator[str]:
     """A new private directory (mode 0700) for Unix-socket endpoints, removed on exit with
     whatever is left in it (a killed process leaves its socket and Zenoh's ``.lock`` file).
 
     In the system's temporary directory, or ``/tmp`` when that path is too long for a socket
-    path (:data:`UNIX_PATH_MAX`)."""
+    path (:data:`UNIX_PATH_MAX`). The directory holds an :data:`OWNER_FILE` (host, PID, boot
+    id): a process killed with SIGKILL cannot remove its directory, so each new one first
+    sweeps the directories left by owners that are gone (:func:`sweep_socket_dirs`)."""
     import shutil
+    import socket
     import tempfile
     d = tempfile.mkdtemp(prefix=prefix)
     if len(os.fsencode(d)) > UNIX_PATH_MAX - 32 and os.path.isdir("/tmp"):
         os.rmdir(d)
         d = tempfile.mkdtemp(prefix=prefix, dir="/tmp")
     try:
+        with open(os.path.join(d, OWNER_FILE), "w", encoding="ascii") as f:
+            f.write(f"{socket.gethostname()} {os.getpid()} {_boot_id()}\n")
+        sweep_socket_dirs(os.path.dirname(d), prefix)
         yield d
     finally:
         shutil.rmtree(d, ignore_errors=True)
