@@ -118,15 +118,17 @@ def test_the_bridge_child_of_a_zenoh_config_file(tmp_path: Path) -> None:
     child.to_config()  # a configuration Zenoh accepts (TLS on, every endpoint tls/)
 
 
-def test_lockstep_trial_behind_the_can_bridge_over_mtls_and_acl(tmp_path: Path) -> None:
-    # no 'bridge' certificate: the plant's host holds only the twin's identity
+@pytest.mark.parametrize("via", ["can", "serial"])
+def test_lockstep_trial_behind_the_bridge_over_mtls_and_acl(tmp_path: Path, via: str) -> None:
+    # no 'bridge' certificate: the plant's host holds only the twin's identity; can: the
+    # emulated MCU on udp_multicast, serial: on a pseudo-terminal pair
     pki = make_pki(tmp_path / "pki", names=("manager", "twin", "estimator", "controller"))
     ids = pki["twin"].cert.parent
     exp = yaml.safe_load((ROOT / "experiments" / "paper_lemniscate.yaml").read_text())
-    exp.update(name="lemniscate-can-mtls", controllers=["bfanftsmc"], duration_s=1.5,
+    exp.update(name=f"lemniscate-{via}-mtls", controllers=["bfanftsmc"], duration_s=1.5,
                robot_id=robot_id("sec"))
     exp.pop("windows", None)  # 'steady' starts at 20 s, after this short trial
-    exp["plant"]["via"] = "can"  # udp_multicast between the emulated MCU and the bridge
+    exp["plant"]["via"] = via
     cfg = tmp_path / "exp.yaml"
     cfg.write_text(yaml.safe_dump(exp, sort_keys=False))
     out = tmp_path / "out"
@@ -140,7 +142,7 @@ def test_lockstep_trial_behind_the_can_bridge_over_mtls_and_acl(tmp_path: Path) 
     (entry,) = json.loads((out / "report.json").read_text())["trials"]
     assert entry.get("faulted") in (None, ""), entry["faulted"]
     trial = load_experiment(cfg).trials[0]
-    assert trial.plant.via == "can"
+    assert trial.plant.via == via
     meta, res = read_trial(entry["mcap"])
     assert entry["samples"] == trial.n_steps == 150  # 1.5 s at 100 Hz, every step ran
     # what the bridge child put crossed the mTLS links and the policy: in lockstep the MCU
@@ -156,5 +158,5 @@ def test_lockstep_trial_behind_the_can_bridge_over_mtls_and_acl(tmp_path: Path) 
     for axis in ("x", "y", "theta"):
         for m in ("rmse", "maxe"):
             a, b = ref[axis][m], got[axis][m]
-            print(f"mTLS+ACL can {axis} {m}: direct {a:.6g}, behind the bridge {b:.6g}")
+            print(f"mTLS+ACL {via} {axis} {m}: direct {a:.6g}, behind the bridge {b:.6g}")
             assert b == pytest.approx(a, rel=0.10), (axis, m, a, b)  # issue 5: within 10 %
