@@ -414,3 +414,125 @@ def test_flipped_rollers_profile_end_to_end(tmp_path, kind) -> None:
         np.testing.assert_allclose(enc.omega, r.twin.omega, atol=19 * 0.005 * 2)
     finally:
         r.close()
+
+
+class _Sink:
+    """A transport that records what the bridge sends (frames are handed in directly)."""
+
+    def __init__(self, yield_in_send: bool = False) -> None:
+        self.protocol = load_protocol()
+        self.counters: dict = {}
+        self.sent: list[Frame] = []
+        self._yield = yield_in_send
+
+    def send(self, f: Frame) -> None:
+        if self._yield:
+            time.sleep(0)  # what a real send does: gives the GIL to the other thread
+        self.sent.append(f)
+
+    def shutdown(self) -> None: ...
+
+    def health(self) -> dict:
+        return {}
+
+    def commands(self) -> list[dict]:
+        return [self.protocol.decode(f)[1] for f in self.sent
+                if self.protocol.decode(f)[0] in (P.MOTOR_CMD_A, P.MOTOR_CMD_B)]
+
+
+def test_command_ahead_of_its_sample_is_held_until_the_sample_arrives() -> None:
+    # feedback: truth behind the emulated board: the truth of sample k leaves the MCU emulator
+    # before sample k's frames, so the controller can answer k before the bridge knows k. The
+    # MCU (lockstep) waits for RefCounter = k: the command must carry k, not k - 1.
+    sink = _Sink()
+    proto = sink.protocol
+    b = Bridge(sink, load_profile("paper_robot"),  # type: ignore[arg-type]
+               BridgeConfig(stamp_mode="mcu", epoch_ns=0))
+    for f in _sample_frames(proto, 4, 40_000, [0] * 4, [0.0] * 4):  # sample 4 at 40 ms
+        b.handle_frame(f)
+    b.command([1.0, 0, 0, 0], stamp_ns=40_000_000)  # answers a known sample: sent at once
+    assert [c["RefCounter"] for c in sink.commands()] == [4, 4]
+    b.command([2.0, 0, 0, 0], stamp_ns=50_000_000)  # answers sample 5, not received yet
+    assert len(sink.commands()) == 2 and b.counters["held_for_sample"] == 1
+    b.handle_frame(_sample_frames(proto, 5, 50_000, [0] * 4, [0.0] * 4)[0])  # its time frame
+    cmds = sink.commands()
+    assert [c["RefCounter"] for c in cmds] == [4, 4, 5, 5]
+    assert cmds[2]["VoltageCh1"] != 0.0 and cmds[2]["Enable"] == 1
+    assert b.error_counts().get("held_timeout", 0) == 0
+
+
+def test_held_command_goes_out_after_hold_s_and_with_a_newer_command() -> None:
+    now = [0]
+    sink = _Sink()
+    b = Bridge(sink, load_profile("paper_robot"),  # type: ignore[arg-type]
+               BridgeConfig(stamp_mode="mcu", epoch_ns=0, hold_s=0.02), mono_ns=lambda: now[0])
+    for f in _sample_frames(sink.protocol, 4, 40_000, [0] * 4, [0.0] * 4):
+        b.handle_frame(f)
+    b.command([1.0, 0, 0, 0], stamp_ns=90_000_000)  # a sample that never comes
+    now[0] = 19_000_000
+    b.maintain()
+    assert sink.commands() == []  # still within hold_s = 20 ms
+    now[0] = 20_000_000
+    b.maintain()
+    assert [c["RefCounter"] for c in sink.commands()] == [4, 4]  # the last counter, as before
+    assert b.error_counts()["held_timeout"] == 1
+    b.command([1.0, 0, 0, 0], stamp_ns=100_000_000)
+    b.command([2.0, 0, 0, 0], stamp_ns=110_000_000)  # the held one goes out first
+    assert len(sink.commands()) == 4 and b.counters["held_superseded"] == 1
+    # stamp_mode host: stamps are the host's clock, never held
+    h = Bridge(_Sink(), load_profile("paper_robot"), BridgeConfig())  # type: ignore[arg-type]
+    h.command([1.0, 0, 0, 0], stamp_ns=10**18)
+    assert len(h.backend.commands()) == 2 and h.counters["held_for_sample"] == 0
+
+
+def test_unknown_mcu_state_is_named_and_counted_and_a_failing_frame_keeps_the_loop() -> None:
+    sink = _Sink()
+    proto = sink.protocol
+    b = Bridge(sink, load_profile("paper_robot"))  # type: ignore[arg-type]
+    # State is an 8-bit signal: a newer firmware's state 9 is not in STATE_NAMES
+    assert len(P.STATE_NAMES) < 9
+    msg = proto.message(P.MCU_HEARTBEAT)  # encoded without the DBC's range check
+    b.handle_frame(Frame(msg.frame_id, bytes(msg.encode(
+        {sg.name: (9 if sg.name == "State" else 0) for sg in msg.signals}, strict=False))))
+    assert b.mcu_state == "STATE_9" and b.error_counts()["unknown_mcu_states"] == 1
+
+    class Boom(Exception):
+        pass
+
+    def boom(frame: Frame) -> list:
+        raise Boom("a handler bug")
+
+    class One:  # a transport that delivers one frame
+        protocol = proto
+        counters: dict = {}
+
+        def recv(self, timeout):
+            return Frame(0x123, bytes(8))
+
+    b.backend = One()  # type: ignore[assignment]
+    b.handle_frame = boom  # type: ignore[method-assign]
+    assert b.receive(0.0) == []  # not raised: run_io (and its deadman) would have ended
+    assert b.error_counts()["handler_errors"] == 1 and "Boom: a handler bug" in b.last_error
+
+
+def test_command_frame_pairs_from_two_threads_never_interleave() -> None:
+    # the node thread's commands and the I/O thread's zeroes (deadman, repeats): each A/B pair
+    # shares one Seq and goes out back to back, else the MCU drops both halves as unpaired
+    sink = _Sink(yield_in_send=True)
+    b = Bridge(sink, load_profile("paper_robot"))  # type: ignore[arg-type]
+    n = 300
+
+    def zeroes() -> None:
+        for _ in range(n):
+            b._send_zero()
+
+    t = threading.Thread(target=zeroes)
+    t.start()
+    for _ in range(n):
+        b.command([1.0, 0, 0, 0])
+    t.join()
+    names = [proto_name for proto_name, _ in (sink.protocol.decode(f) for f in sink.sent)]
+    sigs = sink.commands()
+    assert len(sigs) == 4 * n
+    assert names == [P.MOTOR_CMD_A, P.MOTOR_CMD_B] * (2 * n)
+    assert all(sigs[i]["Seq"] == sigs[i + 1]["Seq"] for i in range(0, len(sigs), 2))

@@ -23,15 +23,17 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(tmp_path: Path, via: str, mode: str = "lockstep", duration: float = 4.0,
-         estimator: dict | None = None, slack: bool = False) -> dict:
+         estimator: dict | None = None, slack: bool = False, feedback: str = "") -> dict:
     exp = yaml.safe_load((ROOT / "experiments" / "paper_lemniscate.yaml").read_text())
     exp["name"] = f"lemniscate-{via}"
     exp["plant"]["via"] = via
     exp["mode"] = mode
+    if feedback:
+        exp["feedback"] = feedback
     if slack:  # real time on a shared machine: watchdogs far beyond any scheduling hiccup
         exp["plant"]["bridge"] = {"deadman_s": 1.0, "watchdog_s": 2.0}
         exp["timeouts"] = {"deadman_s": 1.0}
-    tag = f"{via}-{mode}"
+    tag = f"{via}-{mode}" + (f"-{feedback}" if feedback else "")
     if estimator is not None:
         exp["estimator"] = estimator
         tag += "-" + estimator["type"]
@@ -68,6 +70,21 @@ def test_lemniscate_behind_the_bridge_matches_the_direct_twin(tmp_path: Path) ->
             enc = next(json.loads(m.data) for _, ch, m in make_reader(fh).iter_messages(
                 topics=["mwomr/mwomr0/sensors/encoders"]))
         assert enc["ticks"] is not None and len(enc["ticks"]) == 4
+
+
+@pytest.mark.parametrize("via", ["can", "serial"])
+def test_truth_feedback_behind_the_bridge_runs_every_step(tmp_path: Path, via: str) -> None:
+    """feedback: truth behind the emulated board, lockstep: the MCU emulator publishes the
+    sample's truth before its frames, so the controller's command for step k can reach the
+    bridge before the bridge has sample k; the bridge holds it for that sample (it used to
+    send step k - 1's counter, the MCU waited for k and the trial faulted within 2-13 steps).
+    Against the direct twin within the issue's 10 %."""
+    t = _run(tmp_path, via, duration=2.0, feedback="truth")
+    direct = _run(tmp_path, "direct", duration=2.0, feedback="truth")
+    assert t["samples"] == direct["samples"] == 200  # every step ran
+    for axis in ("x", "y", "theta"):
+        a, b = direct["metrics"][axis]["rmse"], t["metrics"][axis]["rmse"]
+        assert b == pytest.approx(a, rel=0.10), (axis, a, b)  # issue 5: within 10 %
 
 
 def test_realtime_trial_behind_the_bridge_runs_every_step(tmp_path: Path) -> None:

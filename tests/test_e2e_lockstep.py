@@ -190,9 +190,15 @@ class SilentController(ControllerNode):
             super().on_estimate(msg, arrival_ns)
 
 
-def test_lockstep_without_reply_faults_with_the_reason(tmp_path: Path, procs: Procs) -> None:
+@pytest.mark.parametrize("via", ["direct", "can"])
+def test_lockstep_without_reply_faults_with_the_reason(tmp_path: Path, procs: Procs,
+                                                       via: str) -> None:
+    # via can: the emulated board's LockstepTimeout (its reason used to be lost to a NameError
+    # in the node's handler, and the trial ended as "node 'twin' lost")
     robot = robot_id()
     cfg = write_experiment(tmp_path / "exp.yaml", robot=robot, lockstep_s=0.5, duration=2.0)
+    if via != "direct":
+        cfg.write_text(cfg.read_text().replace("  type: twin\n", f"  type: twin\n  via: {via}\n"))
     exp = load_experiment(cfg)
     _, trials, _ = load_trials(cfg)
     ep = endpoint()
@@ -211,10 +217,14 @@ def test_lockstep_without_reply_faults_with_the_reason(tmp_path: Path, procs: Pr
             th.join(timeout=10)
             ctrl.close()
     assert res.faulted is not None
-    assert "twin: lockstep: no cmd/wheels stamped for step 20" in res.faulted
-    assert "timeouts.lockstep_s" in res.faulted
+    if via == "direct":
+        assert "twin: lockstep: no cmd/wheels stamped for step 20" in res.faulted
+        assert "timeouts.lockstep_s" in res.faulted
+        np.testing.assert_array_equal(res.truth, run_trial_inprocess(exp.trials[0]).truth[:20])
+    else:  # the MCU waits for the command whose RefCounter is sample 20's
+        assert "twin: lockstep: no command answering sample 20 within 0.5 s" in res.faulted, \
+            res.faulted
     assert res.samples == 20  # the steps that completed
-    np.testing.assert_array_equal(res.truth, run_trial_inprocess(exp.trials[0]).truth[:20])
 
 
 def _children(pid: int) -> list[int]:

@@ -116,9 +116,12 @@ class BridgeConfig:
     epoch_ns: int = 0  # [ns] added to the MCU clock in stamp_mode "mcu"
     reopen_backoff_s: tuple[float, float] = (0.05, 2.0)  # [s] first and largest retry delay
     drift_ppm: float = 100.0  # [ppm] clock drift the "host" stamp mapping allows
+    #: [s] stamp_mode "mcu": the longest a command answering a sample the bridge has not
+    #: received yet is held for it (see Bridge.command)
+    hold_s: float = 0.02
 
     def __post_init__(self) -> None:
-        for name in ("deadman_s", "heartbeat_s", "mcu_timeout_s"):
+        for name in ("deadman_s", "heartbeat_s", "mcu_timeout_s", "hold_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"bridge {name} = {v!r}: must be a finite number > 0 [s]")
@@ -177,6 +180,8 @@ class Bridge:
         self._hb_counter = 0
         self._clear_faults_pending = True
         self._mode = P.MODE_DUTY if profile.command == "duty" else P.MODE_VOLTAGE
+        #: a command held for its sample: (logical voltages, stamp, monotonic deadline)
+        self._held: tuple[np.ndarray, int, int] | None = None
         # receive side
         self._sample: _Sample | None = None
         self._last_counter = 0
@@ -205,6 +210,28 @@ class Bridge:
                 return c
         return self._last_counter
 
+    def _ahead(self, stamp_ns: int | None) -> bool:
+        """Whether a command stamped ``stamp_ns`` answers a sample newer than every one the
+        bridge has received: possible when the controller's feedback does not come through the
+        bridge (``feedback: truth`` behind the emulated board, whose truth goes out before the
+        sample's frames). Only in stamp_mode "mcu", where the stamps are the MCU's samples'."""
+        if stamp_ns is None or self.config.stamp_mode != "mcu":
+            return False
+        s = self._sample
+        return int(stamp_ns) not in self._stamp_to_counter and (s is None or stamp_ns > s.stamp_ns)
+
+    def _release_held(self, why: str) -> None:
+        """Send the held command now: with its sample's counter if that sample arrived, else
+        with the last counter (``why`` is counted: ``held_<why>``)."""
+        held, self._held = self._held, None
+        if held is None:
+            return
+        arr, stamp, _ = held
+        if why != "matched":
+            self.counters[f"held_{why}"] += 1
+        self._send_channels(self.profile.to_channels(arr), enable=True,
+                            ref=self._ref_counter(stamp))
+
     def command(self, u: Sequence[float], stamp_ns: int | None = None) -> bool:
         """Send four logical wheel voltages [V]; returns True if they were sent as given
         (possibly limited), False if rejected (non-finite: zero was sent instead).
@@ -232,17 +259,32 @@ class Bridge:
         if over.any():
             self.counters["clamped"] += int(over.sum())
             arr = np.clip(arr, -um, um)
-        self._last_cmd_ns = self.mono_ns()
-        if self.deadman_active:
-            self.deadman_active = False
-            self.counters["deadman_released"] += 1
-        self.last_command = arr
-        self._send_channels(self.profile.to_channels(arr), enable=True,
-                            ref=self._ref_counter(stamp_ns))
-        self.counters["commands"] += 1
+        with self._tx_lock:  # against the I/O thread's deadman, held release and zeroes
+            self._last_cmd_ns = self.mono_ns()
+            if self.deadman_active:
+                self.deadman_active = False
+                self.counters["deadman_released"] += 1
+            self.last_command = arr
+            self.counters["commands"] += 1
+            if self._held is not None:  # a newer command: the held one goes first
+                self._release_held("superseded")
+            if self._ahead(stamp_ns):
+                # the MCU waits for RefCounter = that sample's counter (lockstep): hold the
+                # command until the sample's time frame arrives (_on_sample_time), at most
+                # hold_s (maintain), instead of sending the previous sample's counter
+                assert stamp_ns is not None
+                self.counters["held_for_sample"] += 1
+                self._held = (arr, int(stamp_ns), self.mono_ns() + int(self.config.hold_s * 1e9))
+                return True
+            self._send_channels(self.profile.to_channels(arr), enable=True,
+                                ref=self._ref_counter(stamp_ns))
         return True
 
     def _send_channels(self, ch: np.ndarray, *, enable: bool, ref: int) -> None:
+        with self._tx_lock:  # one Seq per pair, and the pair's halves back to back
+            self._send_pair(ch, enable, ref)
+
+    def _send_pair(self, ch: np.ndarray, enable: bool, ref: int) -> None:
         seq = self._seq
         self._seq = (self._seq + 1) & 0xFF
         common = {"Seq": seq, "Mode": self._mode, "Enable": int(enable), "RefCounter": ref}
@@ -289,7 +331,13 @@ class Bridge:
             return []
         if frame is None:
             return []
-        return self.handle_frame(frame)
+        try:
+            return self.handle_frame(frame)
+        except Exception as exc:  # noqa: BLE001 -- one frame must not end the I/O loop (and
+            # with it the deadman): counted, kept in last_error, the loop goes on
+            self.counters["handler_errors"] += 1
+            self.last_error = f"frame {frame.arbitration_id:#x}: {type(exc).__name__}: {exc}"
+            return []
 
     def handle_frame(self, frame: Frame) -> list[Reading]:
         """Decode one MCU frame; a malformed one is dropped and counted, never raised."""
@@ -312,7 +360,7 @@ class Bridge:
         if name == P.STATUS:
             return [self._on_status(sig, rx_wall)]
         if name == P.MCU_HEARTBEAT:
-            self.mcu_state = P.STATE_NAMES[int(sig["State"])]
+            self.mcu_state = self._state_name(sig)
             return []
         if name == P.VERSION:
             self.mcu_version = {k: int(v) for k, v in sig.items()}
@@ -324,6 +372,15 @@ class Bridge:
             return []
         self.counters["unexpected_frames"] += 1  # a host frame (cannot pass the filter)
         return []
+
+    def _state_name(self, sig: dict[str, Any]) -> str:
+        """The MCU state's name; a value this host does not know (a newer firmware's) is
+        named ``STATE_<n>`` and counted, not raised."""
+        n = int(sig["State"])
+        if 0 <= n < len(P.STATE_NAMES):
+            return P.STATE_NAMES[n]
+        self.counters["unknown_mcu_states"] += 1
+        return f"STATE_{n}"
 
     def _on_sample_time(self, sig: dict[str, Any], rx_wall: int) -> list[Reading]:
         us = int(sig["TimeUs"])
@@ -360,6 +417,11 @@ class Bridge:
         self._stamp_to_counter[stamp] = counter
         while len(self._stamp_to_counter) > 64:
             self._stamp_to_counter.popitem(last=False)
+        held = self._held
+        if held is not None and held[1] <= stamp:
+            with self._tx_lock:
+                if self._held is held:
+                    self._release_held("matched" if held[1] == stamp else "unmatched")
         return []
 
     def _current(self, counter: int) -> _Sample | None:
@@ -418,7 +480,7 @@ class Bridge:
 
     def _on_status(self, sig: dict[str, Any], rx_wall: int) -> StatusReading:
         faults = tuple(f for f in P.STATUS_FAULTS if int(sig[f]))
-        state = P.STATE_NAMES[int(sig["State"])]
+        state = self._state_name(sig)
         if faults != self.mcu_faults:
             for f in set(faults) - set(self.mcu_faults):
                 self.counters[f"mcu_fault:{f}"] += 1
@@ -435,15 +497,23 @@ class Bridge:
             if self._reopen_at is not None and now >= self._reopen_at:
                 self._try_reopen(now)
             return
+        held = self._held
+        if held is not None and now >= held[2]:
+            with self._tx_lock:
+                if self._held is held:
+                    self._release_held("timeout")  # its sample did not come within hold_s
         dm_ns = int(self.config.deadman_s * 1e9)
         if (self._last_cmd_ns is not None and not self.deadman_active
                 and now - self._last_cmd_ns >= dm_ns):
-            self.deadman_active = True
-            self.deadman_at_ns = now
-            self.counters["deadman_trips"] += 1
-            self.last_error = (f"deadman: no command for {self.config.deadman_s * 1e3:.0f} ms, "
-                               f"motors zeroed")
-            self._send_zero()
+            with self._tx_lock:  # a command arriving meanwhile wins
+                last = self._last_cmd_ns
+                if not self.deadman_active and now - last >= dm_ns:
+                    self.deadman_active = True
+                    self.deadman_at_ns = now
+                    self.counters["deadman_trips"] += 1
+                    self.last_error = (f"deadman: no command for "
+                                       f"{self.config.deadman_s * 1e3:.0f} ms, motors zeroed")
+                    self._send_zero()
         if now >= self._next_hb_ns:
             self._next_hb_ns = now + int(self.config.heartbeat_s * 1e9)
             if self.deadman_active:
@@ -517,7 +587,8 @@ class Bridge:
     def error_counts(self) -> dict[str, int]:
         """Every error counter (bridge and transport), for the node's decode_errors."""
         keys = ("decode_errors", "stray_frames", "incomplete_samples", "rejected_nonfinite",
-                "rejected_shape", "link_failures", "bus_off", "tx_while_down")
+                "rejected_shape", "link_failures", "bus_off", "tx_while_down",
+                "handler_errors", "unknown_mcu_states", "held_timeout", "held_unmatched")
         out = {k: self.counters[k] for k in keys if self.counters[k]}
         for k, v in self.backend.counters.items():
             if k not in ("tx", "rx", "filtered", "reopen") and v:

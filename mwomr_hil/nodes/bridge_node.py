@@ -118,7 +118,8 @@ class BridgeNode(Node):
             self.bridge.run_io(self._io_stop, self._on_readings)
         except Exception as exc:  # never die silently: the node reports and stops
             self.logger.exception("bridge I/O loop failed")
-            self._post(lambda _: self.set_state("faulted", f"bridge I/O loop: {exc!r}"))
+            why = f"bridge I/O loop: {exc!r}"  # bound now: Python unbinds `exc` after the block
+            self._post(lambda _: self.set_state("faulted", why))
 
     def _can_loop(self) -> None:
         """Hand the recorded frames over every period (CanFrameRecorder.poll)."""

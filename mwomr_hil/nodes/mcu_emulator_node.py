@@ -202,7 +202,8 @@ class McuEmulatorNode(TrialNode):
                     self._report_zero()
         except Exception as exc:
             self.logger.exception("MCU firmware loop failed")
-            self._post(lambda: self.fault(f"MCU emulator loop: {type(exc).__name__}: {exc}"))
+            why = f"MCU emulator loop: {type(exc).__name__}: {exc}"  # `exc` ends with the block
+            self._post(lambda: self.fault(why))
 
     def _report_zero(self) -> None:
         e = self.emu
@@ -253,8 +254,9 @@ class McuEmulatorNode(TrialNode):
                     return
                 self.step = n - 1
         except LockstepTimeout as exc:
+            why = f"lockstep: {exc}"  # bound now: Python unbinds `exc` when the block ends
             self._post(lambda: (setattr(self, "deadline_misses", self.deadline_misses + 1),
-                                self.fault(f"lockstep: {exc}")))
+                                self.fault(why)))
             return
         finally:
             e.on_measured = None
