@@ -221,3 +221,56 @@ def test_bad_options_exit_2() -> None:
                         "no_such_robot", "--interface", "udp_multicast", "--channel",
                         "239.74.163.2"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "available" in p.stderr
+
+
+def _twin_config(tmp_path, via: str):
+    from nodes_support import robot_id, write_experiment
+    cfg = write_experiment(tmp_path / "exp.yaml", robot=robot_id())
+    cfg.write_text(cfg.read_text().replace("  type: twin\n", f"  type: twin\n  via: {via}\n"))
+    return cfg
+
+
+def test_hand_started_twin_behind_the_bridge_stops_cleanly_on_ctrl_c(tmp_path) -> None:
+    # Ctrl-C in a terminal signals the whole foreground process group: the twin and (before)
+    # its bridge child, which then got a second SIGINT from the twin's close() and printed a
+    # KeyboardInterrupt traceback in the middle of closing its Zenoh session
+    import tempfile
+    cfg = _twin_config(tmp_path, "serial")
+    before = {d for d in os.listdir(tempfile.gettempdir()) if d.startswith("mwomr-mcu-")}
+    sock = tmp_path / "z.sock"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, "-m", "mwomr_hil.cli", "node", "twin", "--config",
+                          str(cfg), "--no-multicast-scouting", "--listen",
+                          f"unixsock-stream/{sock}"], stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    try:
+        lines: list[str] = []
+        assert p.stdout is not None
+        for raw in p.stdout:  # until the bridge child is up
+            lines.append(raw.decode(errors="replace"))
+            if "bridge up" in lines[-1]:
+                break
+        assert any("bridge up" in ln for ln in lines), "".join(lines[-30:])
+        time.sleep(0.5)
+        os.killpg(p.pid, signal.SIGINT)  # what the terminal does
+        out = "".join(lines) + p.communicate(timeout=30)[0].decode(errors="replace")
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(5)
+    assert p.returncode == 0, out[-3000:]
+    assert "Traceback" not in out and "KeyboardInterrupt" not in out, out[-3000:]
+    # the pseudo-terminal's temporary directory went with the run
+    after = {d for d in os.listdir(tempfile.gettempdir()) if d.startswith("mwomr-mcu-")}
+    assert after <= before, after - before
+
+
+def test_hand_started_twin_takes_bus_options_without_backend(tmp_path) -> None:
+    # --profile (any bus option) used to be ignored unless --backend was given too
+    cfg = _twin_config(tmp_path, "can")
+    r = subprocess.run([sys.executable, "-m", "mwomr_hil.cli", "node", "twin", "--config",
+                        str(cfg), "--no-multicast-scouting", "--listen",
+                        f"unixsock-stream/{tmp_path / 'z.sock'}", "--profile", "no_such_profile"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "no_such_profile" in r.stderr

@@ -250,6 +250,16 @@ def test_out_of_range(extra: str, key: str, expect: str) -> None:
     assert err.startswith("x.yaml:4:")
 
 
+def test_control_period_behind_the_bridge_must_be_whole_microseconds() -> None:
+    # 300 Hz: 3333333 ns; the MCU clock counts us (mcu_emulator_node.prepare_trial refused it
+    # only at run time). Direct twins take any rate.
+    err = one_error(MINIMAL + "control_rate_hz: 300\nphysics_rate_hz: 900\nplant: {via: can}\n")
+    assert err.startswith("x.yaml:4:18: control_rate_hz: ") and "3333333 ns" in err, err
+    assert "not a whole number of microseconds" in err and "250" in err
+    parse_experiment(MINIMAL + "control_rate_hz: 300\nphysics_rate_hz: 900\n", "x.yaml")
+    parse_experiment(MINIMAL + "control_rate_hz: 250\nplant: {via: serial}\n", "x.yaml")
+
+
 def test_unknown_trajectory_type_and_controller_name() -> None:
     errs = errors_of("""\
         name: t

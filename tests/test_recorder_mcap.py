@@ -46,6 +46,10 @@ def test_every_key_recorded_with_schema_counts_and_seq(tmp_path: Path) -> None:
         probe = s2.declare_publisher(k.key("probe"))
         wait_until(lambda: (probe.put(b"{}") or True) and bool(rec.stats()["unknown"]), 10,
                    "the recorder to receive", step_s=0.01)
+        # valid for its schema (sec has no upper bound) but past a uint64 MCAP time: it used
+        # to kill the writer thread, and nothing after it was recorded
+        pubs[keys.CMD].put(b'{"timestamp":{"sec":20000000000,"nsec":0},"seq":98,'
+                           b'"u":[0,0,0,0]}')
         sent: dict[str, list[Any]] = {}
         for sfx, typ in keys.TOPICS.items():
             for i in range(N):
@@ -56,7 +60,8 @@ def test_every_key_recorded_with_schema_counts_and_seq(tmp_path: Path) -> None:
                 sent.setdefault(_concrete(sfx), []).append(decode(typ, encode(msg)))
         pubs[keys.CMD].put(b'{"timestamp":{"sec":1,"nsec":2},"seq":99,"u":[1,2]}')  # bad
         wait_until(lambda: all(rec.count(_concrete(sfx)) == N for sfx in keys.TOPICS)
-                   and rec.stats()["decode_errors"], 20, "every message to be written")
+                   and sum(rec.stats()["decode_errors"].values()) == 2, 20,
+                   "every message to be written")
         rec.close({"faulted": ""})
         rec.close()  # safe twice
 
@@ -85,7 +90,7 @@ def test_every_key_recorded_with_schema_counts_and_seq(tmp_path: Path) -> None:
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert meta["mwomr.test"] == {"hello": "world"}
     stats = json.loads(meta["mwomr.outcome"]["recorder_json"])
-    assert stats["decode_errors"] == {keys.CMD: 1}
+    assert stats["decode_errors"] == {keys.CMD: 2}  # the malformed one and the far future
     assert set(stats["unknown"]) == {"probe"}  # a key with no declared type: counted, not kept
     assert stats["seq_gaps"] == {}
     assert all(stats["last_seq"][_concrete(s)] == N - 1 for s in keys.TOPICS)

@@ -879,6 +879,13 @@ def _cross_checks(ctx: _Ctx, doc: Any) -> None:
                        f"physics_rate_hz ({_fmt(phys)} Hz) must be an integer multiple of "
                        f"control_rate_hz ({_fmt(ctrl)} Hz), e.g. "
                        f"{_fmt(ctrl * max(1, round(ratio)))}")
+    pl = doc.get("plant") if isinstance(doc.get("plant"), dict) else {}
+    if _ok(ctrl) and pl.get("via") in ("can", "serial") and int(round(1e9 / ctrl)) % 1000:
+        ctx.err_at("control_rate_hz" if "control_rate_hz" in doc else "plant.via",
+                   f"control_rate_hz ({_fmt(ctrl)} Hz) with plant.via: {pl['via']}: the "
+                   f"period {int(round(1e9 / ctrl))} ns is not a whole number of microseconds "
+                   "(the MCU clock counts us); choose a rate such as 100, 200, 250, 500 or "
+                   "1000 Hz")
     if _ok(ctrl) and _ok(duration) and duration * ctrl < 1:
         ctx.err_at("duration_s", f"duration_s ({_fmt(duration)} s) is shorter than one control "
                                  f"period ({_fmt(1 / ctrl)} s)")

@@ -59,6 +59,7 @@ from ..msgs.types import VERSION
 from .result import TrialResult
 
 _SEQ_MOD = 1 << 32
+_U64 = 1 << 64  #: MCAP times are uint64 [ns]
 #: keep at most this many distinct controller event kinds (as the in-process runner does)
 _MAX_EVENT_KINDS = 50
 
@@ -272,8 +273,13 @@ class Recorder:
                 self._decode_errors[suffix] += 1
             return
         seq = msg.seq
-        w.add_message(cid, log_time=recv_ns, data=payload,
-                      publish_time=time_to_ns(msg.timestamp), sequence=seq % _SEQ_MOD)
+        stamp = time_to_ns(msg.timestamp)
+        if stamp >= _U64:  # valid JSON for its schema (sec has no upper bound), but past what
+            with self._lock:  # an MCAP time holds (year 2554): dropped and counted, not fatal
+                self._decode_errors[suffix] += 1
+            return
+        w.add_message(cid, log_time=recv_ns, data=payload, publish_time=stamp,
+                      sequence=seq % _SEQ_MOD)
         with self._lock:
             self._counts[suffix] += 1
             last = self._last_seq.get(suffix)

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -101,7 +102,11 @@ class McuEmulatorNode(TrialNode):
     # ------------------------------------------------------------------------ lifecycle
     def open(self) -> "McuEmulatorNode":
         if self._bridge_cmd and self._bridge_proc is None:
-            self._bridge_proc = subprocess.Popen(self._bridge_cmd, stdin=subprocess.DEVNULL)
+            # its own session: a terminal's Ctrl-C reaches this process only, which then
+            # stops the bridge in order (close: SIGINT, the bridge zeroes the motors first);
+            # if this process dies, the bridge sees --parent-pid go
+            self._bridge_proc = subprocess.Popen(self._bridge_cmd, stdin=subprocess.DEVNULL,
+                                                 start_new_session=True)
         super().open()
         if self._fw is None:
             self._fw = threading.Thread(target=self._firmware, name="mcu-firmware", daemon=True)
@@ -377,16 +382,22 @@ def run_as_twin(args: argparse.Namespace, trials: dict[str, TrialSpec], robot: s
         settings = plant_settings(trials)
         if settings is None:
             raise SettingsError("no trial runs behind the bridge (plant.via is direct)")
-        settings = from_args(args, settings.resolved_for_run()) if getattr(
-            args, "backend", None) else settings.resolved_for_run()
+        # the bus options given on the command line override the trial's (each only when
+        # given), then what a run must choose itself (a multicast port, a pty path)
+        given = from_args(args, settings)
+        settings = given.resolved_for_run()
         zopts = ZenohOptions.from_args(args)
         targs = (["--config", args.config] if getattr(args, "config", None)
                  else ["--trials-json", args.trials_json])
         if getattr(args, "trial", None):
             targs += ["--trial", args.trial]
-        return run(settings, zopts, robot, trials=trials, name="twin",
-                   parent_pid=getattr(args, "parent_pid", None), source=source,
-                   bridge_trials_args=targs)
+        try:
+            return run(settings, zopts, robot, trials=trials, name="twin",
+                       parent_pid=getattr(args, "parent_pid", None), source=source,
+                       bridge_trials_args=targs)
+        finally:
+            if settings.serial_port != given.serial_port:  # the pty's directory is ours
+                shutil.rmtree(os.path.dirname(settings.serial_port), ignore_errors=True)
     except DEVICE_ERRORS as exc:
         print(f"mwomr-hil node twin (behind the bridge): {exc}", file=sys.stderr)
         return 2

@@ -632,16 +632,16 @@ def run_nodes_process(makers: Sequence[Callable[[zenoh.Session], Node]], zopts: 
     session's local delivery (a few microseconds here, against ~0.1 ms for a hop between
     processes). SIGINT/SIGTERM, or any node stopping, stops all; returns the largest exit
     status."""
-    with zopts.open() as session, contextlib.ExitStack() as stack:
-        nodes = [stack.enter_context(make(session)) for make in makers]
-        previous: dict[int, Any] = {}
-        if install_signals:
-            def on_signal(signum: int, frame: FrameType | None) -> None:
-                for n in nodes:
-                    n.request_stop()
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                previous[sig] = signal.signal(sig, on_signal)
-        try:
+    previous: dict[int, Any] = {}
+    try:
+        with zopts.open() as session, contextlib.ExitStack() as stack:
+            nodes = [stack.enter_context(make(session)) for make in makers]
+            if install_signals:
+                def on_signal(signum: int, frame: FrameType | None) -> None:
+                    for n in nodes:
+                        n.request_stop()
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    previous[sig] = signal.signal(sig, on_signal)
             if len(nodes) == 1:
                 return nodes[0].run()
             codes = [0] * len(nodes)
@@ -666,9 +666,10 @@ def run_nodes_process(makers: Sequence[Callable[[zenoh.Session], Node]], zopts: 
                 while t.is_alive():
                     t.join(0.2)
             return max(codes)
-        finally:
-            for sig, h in previous.items():
-                signal.signal(sig, h)
+    finally:  # only once the nodes and the session are closed: a second Ctrl-C (a child's
+        # process group gets the terminal's, then its parent's) must not interrupt the close
+        for sig, h in previous.items():
+            signal.signal(sig, h)
 
 
 def configure_logging(verbose: bool = False) -> None:
