@@ -536,3 +536,27 @@ def test_command_frame_pairs_from_two_threads_never_interleave() -> None:
     assert len(sigs) == 4 * n
     assert names == [P.MOTOR_CMD_A, P.MOTOR_CMD_B] * (2 * n)
     assert all(sigs[i]["Seq"] == sigs[i + 1]["Seq"] for i in range(0, len(sigs), 2))
+
+
+def test_reopen_zeroes_only_a_bridge_that_drove_the_motors() -> None:
+    # a lone zero after a reopen latches the MCU ACTIVE and its watchdog trips 200 ms later:
+    # a WatchdogTripped fault that stays, on a robot nobody drove
+    from mwomr_hil.bridge.errors import BackendError
+
+    class Reopenable(_Sink):
+        def reopen(self) -> None: ...
+
+    for driven in (False, True):
+        now = [0]
+        sink = Reopenable()
+        b = Bridge(sink, load_profile("paper_robot"),  # type: ignore[arg-type]
+                   BridgeConfig(reopen_backoff_s=(0.05, 1.0)), mono_ns=lambda: now[0])
+        if driven:
+            b.command([1.0, 0, 0, 0])
+        b._link_failed(BackendError("cable pulled"))
+        n = len(sink.commands())
+        now[0] = 60_000_000  # past the first backoff
+        b.maintain()
+        assert b.link_up and b.counters["reopened"] == 1
+        after = sink.commands()[n:]
+        assert ([c["Enable"] for c in after] == [0, 0]) if driven else after == [], after

@@ -221,6 +221,15 @@ def test_bad_options_exit_2() -> None:
                         "no_such_robot", "--interface", "udp_multicast", "--channel",
                         "239.74.163.2"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "available" in p.stderr
+    # values that used to be replaced silently (0 Hz ran at 100 Hz; baud rate 0 was ignored)
+    for node, opt, val in [("mcu-emulator", "--sample-rate-hz", "0"),
+                           ("mcu-emulator", "--sample-rate-hz", "-5"),
+                           ("bridge", "--baudrate", "0")]:
+        p = subprocess.run([sys.executable, "-m", "mwomr_hil.cli", "node", node, "--backend",
+                            "serial", "--serial-port", "/nonexistent/x.pty", opt, val],
+                           capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2, p.stderr
+        assert re.search(rf"{opt} = {val}(\.0)?: must be a finite number > 0", p.stderr), p.stderr
 
 
 def _twin_config(tmp_path, via: str):

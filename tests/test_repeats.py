@@ -142,7 +142,8 @@ def test_report_from_mcaps_keeps_the_experiment_order(tmp_path: Path) -> None:
     baseline followed the file order and every difference flipped sign)."""
     p = tmp_path / "s.yaml"
     p.write_text(_yaml("seeds: [1, 2]", duration=1).replace("[csmc, nftsmc]", "[nftsmc, csmc]")
-                 + f"robot_id: order{abs(hash(str(tmp_path))) % 10 ** 6}\n")
+                 + f"robot_id: order{abs(hash(str(tmp_path))) % 10 ** 6}\n"
+                 + "description: two seeds, reversed\n")
     r = subprocess.run([sys.executable, "-m", "mwomr_hil.cli", "run", str(p), "--no-figures",
                         "--out", str(tmp_path / "run")], capture_output=True, text=True,
                        timeout=600)
@@ -157,6 +158,9 @@ def test_report_from_mcaps_keeps_the_experiment_order(tmp_path: Path) -> None:
     b = json.loads((tmp_path / "rep" / "report.json").read_text())["repeats"]
     assert b["baseline"] == a["baseline"] == "nftsmc"
     assert b == a
+    # the experiment's description comes back from the MCAP too (it used to be dropped)
+    assert json.loads((tmp_path / "rep" / "report.json").read_text())["description"] == \
+        "two seeds, reversed"
 
 
 def test_repeats_run_over_zenoh_like_in_process(tmp_path: Path) -> None:

@@ -15,6 +15,7 @@ further python-can listener added with :meth:`CanBackend.add_listener` (the brid
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import Any
 
@@ -48,6 +49,9 @@ class CanBackend(DriverBackend):
         self._added: list[can.Listener] = []  # add_listener; kept across reopen
         self._logger_kept: Any = None  # the --can-log writer, kept across reopen
         self._bad_in_a_row = 0  # receive errors in a row (a run of them: reopen)
+        #: the log writer and the listeners are fed from two threads (frames sent by the node
+        #: thread, received by the I/O loop); python-can's writers are not thread-safe
+        self._tap_lock = threading.Lock()
         super().__init__(*args, **kwargs)  # opens the bus
 
     def _open_internal(self) -> None:
@@ -80,8 +84,9 @@ class CanBackend(DriverBackend):
     def _send_internal(self, frame: Frame) -> None:
         msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
                           is_extended_id=False, timestamp=time.time(), is_rx=False)
-        for listener in self._added:  # before the bus has it: causal order
-            listener.on_message_received(msg)
+        with self._tap_lock:
+            for listener in self._added:  # before the bus has it: causal order
+                listener.on_message_received(msg)
         try:
             self.bus.send(msg, timeout=0.05)
         except can.CanError as exc:
@@ -89,7 +94,8 @@ class CanBackend(DriverBackend):
                 f"CAN send of 0x{frame.arbitration_id:x} failed on {self._channel_info}: {exc}"
                 f" (bus-off, no other node acknowledging, or the TX queue is full)") from exc
         if self._logger is not None:
-            self._logger.on_message_received(msg)
+            with self._tap_lock:
+                self._logger.on_message_received(msg)
 
     def add_listener(self, listener: can.Listener) -> None:
         """Hand every frame the log gets (sent, received from the other node, error frames)
@@ -100,10 +106,11 @@ class CanBackend(DriverBackend):
         self._added.append(listener)
 
     def _tap(self, msg: can.Message) -> None:
-        if self._logger is not None:
-            self._logger.on_message_received(msg)
-        for listener in self._added:
-            listener.on_message_received(msg)
+        with self._tap_lock:
+            if self._logger is not None:
+                self._logger.on_message_received(msg)
+            for listener in self._added:
+                listener.on_message_received(msg)
 
     @property
     def channel_info(self) -> str:
@@ -146,10 +153,11 @@ class CanBackend(DriverBackend):
 
     def shutdown(self) -> None:
         super().shutdown()
-        logger = self._logger_kept
-        if logger is not None:
+        with self._tap_lock:
+            logger = self._logger_kept
             self._logger_kept = None
             self._logger = None
+        if logger is not None:
             try:
                 logger.stop()
             except Exception:

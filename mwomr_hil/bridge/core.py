@@ -559,7 +559,9 @@ class Bridge:
             self._clear_faults_pending = True
             self._sample = None
             self.counters["reopened"] += 1
-        self._send_zero()  # the MCU may have tripped its watchdog meanwhile: start from zero
+        if self._last_cmd_ns is not None:  # the MCU may have tripped its watchdog meanwhile:
+            self._send_zero()  # start from zero. Never driven: nothing to undo, and a lone
+            # zero would latch the MCU ACTIVE and trip its watchdog (a fault that stays)
 
     def run_io(self, stop: threading.Event, on_readings: Callable[[list[Reading]], None],
                poll_s: float = 0.005) -> None:

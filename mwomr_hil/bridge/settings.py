@@ -319,8 +319,8 @@ def from_args(args: argparse.Namespace, base: TransportSettings | None = None
         upd["backend"] = args.backend
     if getattr(args, "serial_port", None):
         upd["serial_port"] = args.serial_port
-    if getattr(args, "baudrate", None):
-        upd["baudrate"] = int(args.baudrate)
+    if getattr(args, "baudrate", None) is not None:
+        upd["baudrate"] = int(_num("--baudrate", args.baudrate))
     if getattr(args, "can_log", None):
         upd["can_log"] = args.can_log
     if getattr(args, "can_record", None):

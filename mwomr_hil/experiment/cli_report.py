@@ -96,8 +96,9 @@ def main(args: argparse.Namespace) -> int:
     order = _experiment_order(raw, trials)
     if order is not None:  # the experiment's trial order, whatever order the files came in
         trials, results, mcaps = ([x[i] for i in order] for x in (trials, results, mcaps))
+    desc = raw.get("description") if isinstance(raw.get("description"), str) else ""
     exp = ExperimentSpec(name=name, trials=tuple(trials), source=", ".join(args.mcaps),
-                         raw=raw)
+                         raw=raw, description=desc)
     from .report import build_report, exit_status
     out = Path(args.out)
     report = build_report(exp, trials, results, out, mcaps, figures=not args.no_figures)

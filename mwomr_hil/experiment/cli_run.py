@@ -47,7 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--inprocess", action="store_true",
                    help="run twin and controller in-process (no Zenoh, no MCAP)")
     p.add_argument("--jobs", type=int, default=None, metavar="N",
-                   help="trials run in parallel (default: min(cores, trials))")
+                   help="with --inprocess: trials run in parallel worker processes "
+                        "(default: min(cores, trials)); over Zenoh the trials of one robot "
+                        "run one after the other (they share its keys) and N is not used")
     p.add_argument("--only", action="append", default=None, metavar="NAME",
                    help="run only this trial (trial name, label or controller); repeatable")
     p.add_argument("--duration", type=float, default=None, metavar="S",

@@ -31,8 +31,8 @@ type is dropped and counted (``decode_errors``), a key with no declared type is 
 
 :func:`read_trial` reads a file with a linear scan (so an unfinished file, without footer or
 summary, reads up to its last complete chunk) and rebuilds the :class:`TrialResult` from the
-messages, exactly as the in-process runner builds it: ``mwomr-hil report RUN.mcap`` regenerates
-the report.
+messages, exactly as the in-process runner builds it: ``mwomr-hil report RUN.mcap --out DIR``
+regenerates the report.
 """
 
 from __future__ import annotations

@@ -201,7 +201,8 @@ class BridgeNode(Node):
         stamp = time_to_ns(msg.timestamp)
         self._last_cmd = (msg.seq, stamp, arrival_ns)
         self.bridge.command(msg.u, stamp_ns=stamp)
-        self._publish_applied(msg.timestamp, self.bridge.last_command)
+        if self.bridge.link_up:  # link down: nothing reached the MCU (counted tx_while_down)
+            self._publish_applied(msg.timestamp, self.bridge.last_command)
         spec, epoch = self._spec, self.bridge.config.epoch_ns
         if (self.can_record is not None and spec is not None and epoch
                 and (stamp - epoch) // spec.control_period_ns >= spec.n_steps - 1):

@@ -50,7 +50,8 @@ from ..bridge.backend import DriverBackend, open_backend
 from ..bridge.mcu_emulator import EmulatedRobot, LockstepTimeout, McuConfig, McuEmulator
 from ..bridge.profiles import load_profile
 from ..bridge.protocol import MCU, STATE_NAMES
-from ..bridge.settings import SettingsError, TransportSettings, from_args, plant_settings
+from ..bridge.settings import (SettingsError, TransportSettings, _num, from_args,
+                               plant_settings)
 from ..experiment.spec import TrialSpec
 from ..msgs import keys
 from ..msgs.types import NodeStatus
@@ -411,7 +412,7 @@ def main(args: argparse.Namespace) -> int:
     return device_main(args, "mcu-emulator", lambda settings, zopts: run(
         settings, zopts, args.robot or "mwomr0", name=getattr(args, "name", None),
         parent_pid=getattr(args, "parent_pid", None),
-        sample_rate_hz=float(getattr(args, "sample_rate_hz", 100.0) or 100.0)),
+        sample_rate_hz=_num("--sample-rate-hz", getattr(args, "sample_rate_hz", 100.0))),
         serial_port_hint=" (where the emulator creates its pseudo-terminal)")
 
 
