@@ -59,14 +59,14 @@ def test_unknown_estimator_type_names_the_registry() -> None:
         """)
     # choices: mwomr_hil.nodes.placeholder.ESTIMATORS, sorted
     assert errs == [f"{at(text, 'kalman')}: estimator.type: unknown value 'kalman'; "
-                    f"choose one of ekf, passthrough"]
+                    f"choose one of ekf, odometry, passthrough"]
     assert at(text, "kalman").startswith("x.yaml:5:")
 
 
 def test_misspelt_estimator_type_gets_a_suggestion() -> None:
     text, errs = errors_of("estimator: {type: passthru}\n")
     assert errs == [f"{at(text, 'passthru')}: estimator.type: unknown value 'passthru' "
-                    f"(did you mean 'passthrough'?); choose one of ekf, passthrough"]
+                    f"(did you mean 'passthrough'?); choose one of ekf, odometry, passthrough"]
 
 
 def test_passthrough_takes_no_options_each_at_its_line() -> None:

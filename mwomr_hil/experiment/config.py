@@ -644,9 +644,19 @@ def _no_options(kind: str) -> Any:
 
 def _ekf_errors(cfg: dict[str, Any], default_map: Any) -> list[str]:
     from ..estimation.estimator import EstimatorConfig
+    return _config_errors(lambda: EstimatorConfig.from_config(cfg, default_map=default_map))
+
+
+def _odometry_errors(cfg: dict[str, Any], default_map: Any) -> list[str]:
+    from ..estimation.odometry import OdometryConfig
+    return _config_errors(lambda: OdometryConfig.from_config(cfg))
+
+
+def _config_errors(build: Any) -> list[str]:
+    """The ``key.path: what`` lines of the SensorConfigError ``build()`` raises, if any."""
     from ..plant.sensors import SensorConfigError
     try:
-        EstimatorConfig.from_config(cfg, default_map=default_map)
+        build()
     except SensorConfigError as exc:
         return exc.errors
     return []
@@ -656,7 +666,8 @@ def _ekf_errors(cfg: dict[str, Any], default_map: Any) -> list[str]:
 #: (``mwomr_hil.nodes.placeholder.ESTIMATORS``): ``check(estimator_mapping, plant.sensors.map)
 #: -> ["estimator.key: what", ...]``. A registered estimator not listed here is built once
 #: with the mapping and its constructor's ValueError reported at ``estimator``.
-ESTIMATOR_CHECKS: dict[str, Any] = {"ekf": _ekf_errors, "passthrough": _no_options("passthrough")}
+ESTIMATOR_CHECKS: dict[str, Any] = {"ekf": _ekf_errors, "odometry": _odometry_errors,
+                                     "passthrough": _no_options("passthrough")}
 
 
 def _estimator_errors(ctx: _Ctx, cfg: dict[str, Any], default_map: Any) -> list[str]:
@@ -974,6 +985,7 @@ def _fault_windows(ctx: _Ctx, plant: PlantSpec, doc: dict[str, Any], taken: set[
     if not plant.faults:
         return ()
     from ..estimation.pluggable import estimator_type
+    from ..nodes.placeholder import IDEAL_SENSOR_ESTIMATORS
     from ..plant.faults import SENSOR_TYPES, FaultError, parse_faults
     try:
         faults = parse_faults(plant.faults)
@@ -988,10 +1000,12 @@ def _fault_windows(ctx: _Ctx, plant: PlantSpec, doc: dict[str, Any], taken: set[
             ctx.err_at(p + ".start_s", f"the fault starts at {_fmt(f.start_ns / 1e9)} s, at or "
                                        f"after the end of the trial (duration_s = "
                                        f"{_fmt(duration)})")
-        if f.type in SENSOR_TYPES and estimator_type(dict(doc.get("estimator") or {})) != "ekf":
+        kind = estimator_type(dict(doc.get("estimator") or {}))
+        if f.type in SENSOR_TYPES and kind in IDEAL_SENSOR_ESTIMATORS:
             ctx.err_at(p + ".type", f"a {f.type} fault acts on the sensor models, which run "
-                                    f"with the EKF estimator only: set estimator: {{type: ekf}} "
-                                    f"or remove the fault")
+                                    f"with the EKF estimator and the odometry one, not with "
+                                    f"{kind} (ideal sensors): set estimator: {{type: ekf}} or "
+                                    f"{{type: odometry}}, or remove the fault")
         elif f.type in SENSOR_TYPES and doc.get("feedback", TrialSpec.feedback) == "truth":
             ctx.err_at(p + ".type", f"a {f.type} fault acts on the sensors, but with feedback: "
                                     f"truth the controller does not use them: set feedback: "

@@ -2,19 +2,21 @@
 
 The algorithm is a pluggable, pure :class:`~mwomr_hil.nodes.placeholder.Estimator` chosen by
 ``estimator: {type: NAME}`` in the trial YAML (registry
-:data:`~mwomr_hil.nodes.placeholder.ESTIMATORS`); in this issue only the placeholder
-``passthrough`` exists. The node converts each message to a sample, calls
-``estimator.update(sample)`` and publishes what it returns, stamped with its samples' stamp.
+:data:`~mwomr_hil.nodes.placeholder.ESTIMATORS`: ``ekf``, ``odometry``, ``passthrough``). The
+node converts each message to a sample, calls ``estimator.update(sample)`` and publishes what
+it returns, stamped with its samples' stamp.
 
-Issue 4: an estimator with ``end_of_step(t_ns)`` (the EKF, ``estimator: {type: ekf}``) publishes
-once per control step instead, when the twin's ``clock`` message for that step arrives (after
-the step's sensor messages, from the same publisher): any sensor sample may be missing, so
-the samples alone cannot tell that a step is complete. The in-process runner calls
-``end_of_step`` after the step's samples, in the same order.
+Issue 4: an estimator with ``end_of_step(t_ns)`` (the EKF, ``estimator: {type: ekf}``, and the
+dead reckoning, ``{type: odometry}``) also publishes when the twin's ``clock`` message for a
+step arrives (after the step's sensor messages, from the same publisher) if ``update`` did not
+return the step's estimate: any sensor sample may be missing, so the samples alone cannot
+tell that a step is complete. The in-process runner calls ``end_of_step`` after the step's
+samples, in the same order.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any, ClassVar
 
 import zenoh
@@ -33,7 +35,22 @@ from .trial_node import TrialNode
 #: node does not decode) messages nobody reads: for the pass-through, 2 of 5 per step.
 INPUTS: dict[str, frozenset[str]] = {
     "passthrough": frozenset({keys.ENCODERS, keys.POSE_SENSOR}),
+    # dead reckoning: no lidar; the IMU only for heading: gyro (see inputs())
+    "odometry": frozenset({keys.ENCODERS, keys.IMU, keys.CLOCK}),
 }
+
+
+def inputs(trial: TrialSpec, every: Iterable[str]) -> frozenset[str]:
+    """The input keys ``trial``'s estimator reads (:data:`INPUTS`; ``every`` for a type not
+    in it)."""
+    est = dict(trial.estimator or {})
+    kind = estimator_type(est)
+    need = INPUTS.get(kind)
+    if need is None:
+        return frozenset(every)
+    if kind == "odometry" and est.get("heading", "gyro") == "wheels":
+        need = need - {keys.IMU}
+    return need
 
 
 class EstimatorNode(TrialNode):
@@ -56,7 +73,7 @@ class EstimatorNode(TrialNode):
         if trials:
             need: set[str] = set(TrialNode.SUBSCRIBES)
             for t in trials.values():
-                need |= INPUTS.get(estimator_type(t.estimator), every.keys())
+                need |= inputs(t, every)
             self.SUBSCRIBES = {k: v for k, v in every.items() if k in need}
         super().__init__(session, trials, robot, **kw)
         self.algo: Estimator | None = None

@@ -28,6 +28,7 @@ import numpy as np
 
 from ..model.kinematics import wheel_to_global
 from ..model.params import PAPER, RobotParams
+from ..estimation.odometry import OdometryEstimator
 from ..estimation.pluggable import DEFAULT_ESTIMATOR, EkfPlugin, estimator_type
 from ..plant.faults import SensorFaults, parse_faults
 from ..plant.sensors import EncoderSample, LidarScan, SensorSuite
@@ -211,8 +212,15 @@ class ModelSensors:
 
 #: estimator registry: ``estimator: {type: NAME}`` in the trial YAML (default
 #: ``DEFAULT_ESTIMATOR``, ``ekf``); ``ekf`` (issue 4) implements the same interface plus
-#: ``from_trial`` and ``end_of_step``; ``passthrough`` is the ideal-sensor stand-in
-ESTIMATORS: dict[str, Any] = {"passthrough": PassThroughEstimator, "ekf": EkfPlugin}
+#: ``from_trial`` and ``end_of_step``, and so does ``odometry`` (dead reckoning from the
+#: encoders and the gyro, no lidar: mwomr_hil.estimation.odometry); ``passthrough`` is the
+#: ideal-sensor stand-in
+ESTIMATORS: dict[str, Any] = {"passthrough": PassThroughEstimator, "ekf": EkfPlugin,
+                              "odometry": OdometryEstimator}
+
+#: the estimators that read ideal sensors (the pose sensor's pose); every other one runs on
+#: the twin's sensor models
+IDEAL_SENSOR_ESTIMATORS = frozenset({"passthrough"})
 
 
 def make_estimator(config: Mapping[str, Any] | None, robot: RobotParams = PAPER,
@@ -233,13 +241,15 @@ def make_estimator(config: Mapping[str, Any] | None, robot: RobotParams = PAPER,
 
 
 def _sensors_name(trial: Any) -> str:
-    return ModelSensors.name if estimator_type(trial.estimator) == "ekf" else IdealSensors.name
+    return IdealSensors.name if estimator_type(trial.estimator) in IDEAL_SENSOR_ESTIMATORS \
+        else ModelSensors.name
 
 
 def make_sensors(trial: Any) -> IdealSensors | ModelSensors:
-    """The twin's sensor model for a trial: the sensor models of issue 4 when the estimator
-    is the EKF (the default, ``estimator: {}`` or ``{type: ekf}``), else the ideal
-    placeholder (``estimator: {type: passthrough}``)."""
+    """The twin's sensor model for a trial: the sensor models of issue 4 for every estimator
+    but the pass-through (the EKF, the default ``estimator: {}`` or ``{type: ekf}``, and
+    ``{type: odometry}``: the same encoders, IMU and scans), the ideal placeholder for
+    ``estimator: {type: passthrough}``."""
     if _sensors_name(trial) == ModelSensors.name:
         return ModelSensors(trial)
     return IdealSensors()
