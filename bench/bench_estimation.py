@@ -10,9 +10,10 @@ wall time and medians measure the neighbours as much as the code.
   prior (5 cm / 5 deg off). Baseline: one ray-cast of the same 360 beams
   (``Lidar.true_ranges``, what the twin does to make the scan). Target (issue 4): <= 5 ms.
 * **estimator per control step** -- a recorded sensor stream (encoders 100 Hz, IMU 100 Hz,
-  lidar 10 Hz, from the twin on a lemniscate) replayed into a fresh :class:`EkfPlugin` in the
-  nodes' order: the step's samples (``update``; it returns the estimate once the step's
-  encoder and IMU samples are in), ``end_of_step``, ``after_step``. Split into what is on the
+  lidar 10 Hz, from the twin on a lemniscate) replayed into a fresh :class:`EkfPlugin` (and,
+  for comparison, the odometry estimator's dead reckoning) in the nodes' order: the step's
+  samples (``update``; it returns the estimate once the step's encoder and IMU samples are
+  in), ``end_of_step``, ``after_step``. Split into what is on the
   step's path (odometry + gyro, one fused update, and the estimate) and what comes after the
   estimate is out (the scan fits). Baselines: the in-process lockstep step without any
   estimator (twin + controller + reference, the runner's loop with truth feedback), and the
@@ -20,9 +21,13 @@ wall time and medians measure the neighbours as much as the code.
 * ``--distributed``: the distributed lockstep step itself, over Zenoh with the node processes
   (``run_experiment_distributed``, one machine): the mean interval between the twin's
   ``clock`` messages in the MCAP, for the same trial with ``feedback: truth``, the
-  pass-through estimator (ideal sensors) and the EKF (sensor models: encoders, IMU, 10 Hz
-  scans), interleaved, ``--repeats`` each; median and minimum. "The estimator adds" (issue 4
-  target: <= 10 % of the lockstep step) is EKF vs pass-through.
+  pass-through estimator (ideal sensors), the odometry estimator (dead reckoning, on the
+  sensor models: encoders, IMU, 10 Hz scans, as the EKF) and the EKF, interleaved,
+  ``--repeats`` each; median and minimum. Two ratios (issue 4 target: the estimator adds
+  <= 10 % to the lockstep step): EKF vs odometry, the same sensor stream from the twin on
+  both sides (what the EKF node adds: its filter, the lidar fits, reading the IMU and scan
+  messages it needs), and EKF vs pass-through (ideal sensors: what estimation with the
+  sensor models adds, the twin's sensor simulation and the extra messages included).
 
 Usage: ``.venv/bin/python bench/bench_estimation.py [--repeats 5] [--duration 60]
 [--distributed] [--dist-duration 20]``.
@@ -41,6 +46,7 @@ import numpy as np
 
 from mwomr_hil.control import make_controller
 from mwomr_hil.estimation.lidar_loc import LidarLocalizer
+from mwomr_hil.estimation.odometry import OdometryEstimator
 from mwomr_hil.estimation.pluggable import EkfPlugin
 from mwomr_hil.experiment.spec import ControllerSpec, PlantSpec, TrialSpec
 from mwomr_hil.plant.sensors import SensorSuite
@@ -97,11 +103,13 @@ def samples(rec: list) -> list[list[Any]]:
     return steps
 
 
-def replay(tr: TrialSpec, steps: list[list[Any]]) -> tuple[float, float]:
-    """Feed a recorded stream to a fresh EKF plug-in in the nodes' order (``update`` per
-    sample, ``end_of_step``, ``after_step``); CPU [s] until the step's estimate is out (from
-    the ``update`` that returns it, or ``end_of_step``), and after it (the scan fits)."""
-    est = EkfPlugin.from_trial(tr)
+def replay(tr: TrialSpec, steps: list[list[Any]], cls: Any = EkfPlugin) -> tuple[float, float]:
+    """Feed a recorded stream to a fresh estimator plug-in (``cls.from_trial``: the EKF, or
+    the odometry estimator) in the nodes' order (``update`` per sample, ``end_of_step``,
+    ``after_step``); CPU [s] until the step's estimate is out (from the ``update`` that
+    returns it, or ``end_of_step``), and after it (the EKF's scan fits)."""
+    est = cls.from_trial(tr)
+    after = getattr(est, "after_step", lambda: None)
     period = tr.control_period_ns
     on_path = deferred = 0.0
     for k, step in enumerate(steps):
@@ -112,13 +120,14 @@ def replay(tr: TrialSpec, steps: list[list[Any]]) -> tuple[float, float]:
                 t_est = cpu()
         if est.end_of_step(k * period) is not None:
             t_est = cpu()
-        est.after_step()
+        after()
         t1 = cpu()
         assert t_est is not None
         on_path += t_est - t0
         deferred += t1 - t_est
     h = est.health()
-    assert h.get("pose.accepted", 0) > 0.95 * h.get("lidar.received", 1), h
+    if cls is EkfPlugin:
+        assert h.get("pose.accepted", 0) > 0.95 * h.get("lidar.received", 1), h
     return on_path, deferred
 
 
@@ -158,6 +167,7 @@ def distributed_step_us(kind: str, duration: float, tmp: str,
 
     fb, est = {"truth": ("truth", "{type: passthrough}"),
                "passthrough": ("estimate", "{type: passthrough}"),
+               "odometry": ("estimate", "{type: odometry}"),
                "ekf": ("estimate", "{type: ekf}")}[kind]
     path = Path(tmp) / f"{kind}.yaml"
     path.write_text(DIST_YAML.format(kind=kind, duration=duration, feedback=fb, estimator=est,
@@ -223,6 +233,7 @@ def main() -> int:
     runs = [replay(tr, steps) for _ in range(args.repeats)]
     step_path = min(r[0] for r in runs) / n
     step_def = min(r[1] for r in runs) / n
+    step_odo = min(replay(tr, steps, OdometryEstimator)[0] for _ in range(args.repeats)) / n
 
     us = 1e6
     print(f"estimator bench: {args.duration:g} s lemniscate, {n} control steps, {m} scans of "
@@ -244,10 +255,14 @@ def main() -> int:
           f"= {step_def / step_truth:5.2f} x   (every 10th step: {step_def * 10 * 1e3:.3f} ms)")
     print(f"estimator total                           {(step_path + step_def) * us:7.1f} "
           f"us/step = {(step_path + step_def) / step_truth:5.2f} x the in-process step")
+    print(f"odometry estimator (dead reckoning)       {step_odo * us:7.1f} us/step "
+          f"= {step_odo / step_truth:5.2f} x   (same stream; the EKF's total is "
+          f"{(step_path + step_def) / step_odo:.1f} x it)")
     if args.distributed:
         import tempfile
         with tempfile.TemporaryDirectory() as tmp:
-            dsteps: dict[str, list[float]] = {"truth": [], "passthrough": [], "ekf": []}
+            dsteps: dict[str, list[float]] = {"truth": [], "passthrough": [], "odometry": [],
+                                              "ekf": []}
             for _ in range(args.repeats):  # interleaved, so machine load hits all alike
                 for kind in dsteps:
                     dsteps[kind].append(distributed_step_us(kind, args.dist_duration, tmp,
@@ -260,11 +275,14 @@ def main() -> int:
               f"runs [us]: {allruns})")
         for k, what in (("truth", "feedback truth (pass-through node idle)"),
                         ("passthrough", "pass-through estimator, ideal sensors"),
+                        ("odometry", "odometry estimator, sensor models + scans"),
                         ("ekf", "EKF, sensor models + 10 Hz scans")):
             print(f"  {what:42s} median {med[k]:6.0f} us, min {low[k]:6.0f} us")
-        print(f"  the EKF adds: median {med['ekf'] / med['passthrough'] - 1:+.1%}, min "
-              f"{low['ekf'] / low['passthrough'] - 1:+.1%} vs pass-through   "
-              "[target <= +10 %]")
+        for base, what in (("odometry", "what the estimator node adds (same sensor stream)"),
+                           ("passthrough", "what estimation with sensor models adds "
+                                           "(ideal sensors)")):
+            print(f"  EKF vs {base}: median {med['ekf'] / med[base] - 1:+.1%}, min "
+                  f"{low['ekf'] / low[base] - 1:+.1%}   {what}   [target <= +10 %]")
     return 0
 
 
