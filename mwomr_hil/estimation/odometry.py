@@ -21,8 +21,8 @@ count difference to the previous sample over ``t_e - t_c`` is the mean wheel spe
 interval, Eq. (1) maps it to the body velocity ``v_b = [xdot_b, ydot_b, thetadot_b]``, and the
 position advances by ``Theta(theta_mid) [xdot_b, ydot_b] (t_e - t_c)`` (Eqs. 2-3) with
 ``theta_mid`` the mean of the headings at both ends (the midpoint rule: for a constant twist
-the chord's length is off by a factor ``sinc(dtheta / 2)``, 1 - dtheta^2 / 24, 4e-7 at
-1.5 rad/s and 100 Hz). A sample without counts integrates its ``omega`` (the mean speed over
+the chord is short by the factor ``sinc(dtheta / 2)`` ~ 1 - dtheta^2 / 24: 1e-5 relative
+at 1.5 rad/s and 100 Hz). A sample without counts integrates its ``omega`` (the mean speed over
 the sensor's own last period). The heading: ``gyro`` integrates each IMU sample's rate over
 its sample period (the twin's gyro, like the MPU6050's low-pass filter, reads the mean rate
 over that period); ``wheels`` integrates ``thetadot_b``.
