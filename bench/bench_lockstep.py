@@ -60,7 +60,8 @@ from mwomr_hil.nodes.runtime import loopback_mesh, unix_socket_dir  # noqa: E402
 
 #: the estimator inputs after which it publishes the step's estimate (nodes.placeholder's
 #: pass-through: pose and wheel speeds; the EKF plug-in: encoders and IMU); others: the clock
-TRIGGER = {"passthrough": (keys.ENCODERS, keys.POSE_SENSOR), "ekf": (keys.ENCODERS, keys.IMU)}
+TRIGGER = {"passthrough": (keys.ENCODERS, keys.POSE_SENSOR), "ekf": (keys.ENCODERS, keys.IMU),
+           "odometry": (keys.ENCODERS, keys.IMU)}  # what completes a step for the estimator
 TWIN_KEYS = (keys.ENCODERS, keys.IMU, keys.POSE_SENSOR, keys.LIDAR, keys.CLOCK, keys.APPLIED,
              keys.TRUTH, keys.TF)
 #: published by the twin after the clock, back to back (nodes.twin)
