@@ -172,7 +172,11 @@ class BridgeNode(Node):
 
     def _clock(self, stamp_ns: int) -> None:
         spec, epoch = self._spec, self.bridge.config.epoch_ns
-        if spec is None or self.state != "running" or not epoch or stamp_ns < epoch:
+        # "ready" too: the emulated board's first sample can come over the bus before this
+        # node's thread has taken the manager's 'start' (lockstep: the epoch is 'prepare''s);
+        # its clock was then lost and the trial had one step less (399 of 400, under load)
+        if spec is None or self.state not in ("ready", "running") or not epoch \
+                or stamp_ns < epoch:
             return
         period = spec.control_period_ns
         k = (stamp_ns - epoch) // period
