@@ -25,7 +25,10 @@ baselines measured in the same run (prints; no asserts).
   costs without any messaging.
 
 Printed: steps/s, real-time factor (simulated / wall; issue 3 target >= 20x at 100 Hz), the
-ratios lockstep step / 3-hop ring (target <= 1.5x) and / same-traffic ring, the CPU per step.
+ratios lockstep step / 3-hop ring (target <= 1.5x) and / same-traffic ring, the CPU per step,
+and two floors: the 3-hop ring (or the same-traffic ring) plus the in-process computation,
+what a step would take if the framework cost nothing beyond bare zenoh-python (the stages of
+a lockstep step wait for each other, so their computation adds to the hops).
 Baselines and trials alternate ``--repeats`` times, so that all see the same machine load.
 """
 
@@ -464,6 +467,12 @@ def main() -> None:
     print(f"  step / 3-hop ring              {step / r3:5.2f}x (target <= 1.5x)")
     print(f"  step / same-traffic ring       {step / rt:5.2f}x")
     print(f"  (step - in-process) / ring     {(step - inproc) / r3:5.2f}x (messaging overhead)")
+    # lower bounds of the step with no overhead at all: the step's computation is sequential
+    # (twin, estimator, controller wait for each other) and so are its three hops
+    print(f"  floor, ring + in-process       {(r3 + inproc) / r3:5.2f}x the ring, "
+          f"{ts / (r3 + inproc):5.1f}x real time (the bare hops + the computation)")
+    print(f"  floor, same traffic + in-proc. {(rt + inproc) / r3:5.2f}x the ring, "
+          f"{ts / (rt + inproc):5.1f}x real time (+ the trial's other messages)")
     if latency:
         print(f"  sensors published -> command at the twin: p50 {latency['p50'] / 1e3:.0f} us, "
               f"p99 {latency['p99'] / 1e3:.0f} us")
