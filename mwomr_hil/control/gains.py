@@ -56,12 +56,17 @@ class AdaptiveBarrierGain:
         self.barrier_fallback = barrier_fallback
         self.kappa = float(barrier_kappa)
         self.freeze_on_saturation = freeze_on_saturation
+        # plain floats for the per-step loop (numpy element access costs ~0.1 us each)
+        self._rho = self.rho.tolist()
+        self._sigma = self.sigma.tolist()
+        self._eps = self.eps.tolist()
+        self._k_bar = None if self.k_bar is None else self.k_bar.tolist()
         self.reset()
 
     def reset(self) -> None:
-        self.integral = np.zeros(3)  # phase-1 integral of Eq. (31)/(70)
-        self.k = np.zeros(3)  # last output gain
-        self.phase = np.full(3, PHASE_INTEGRAL, dtype=int)
+        self.integral = [0.0, 0.0, 0.0]  # phase-1 integral of Eq. (31)/(70)
+        self.k = [0.0, 0.0, 0.0]  # last output gain
+        self.phase = [PHASE_INTEGRAL] * 3
         self.t_prev: float | None = None
         self.t_switch: list[float | None] = [None, None, None]  # t_i*
         self.events: dict[str, int] = {}
@@ -73,46 +78,55 @@ class AdaptiveBarrierGain:
     def step(self, t: float, s: np.ndarray, saturated: bool = False) -> tuple[np.ndarray, np.ndarray,
                                                                              list[str]]:
         """Advance to time t [s] with sliding variable s; return (k_hat, phase, events)."""
+        k, phase, events = self.step_floats(t, np.asarray(s, dtype=float).tolist(), saturated)
+        return np.array(k), np.array(phase), events
+
+    def step_floats(self, t: float, s: list[float], saturated: bool = False
+                    ) -> tuple[list[float], list[int], list[str]]:
+        """:meth:`step` on 3 plain floats; returns this law's own lists (k_hat, phase): copy
+        them to keep them past the next step."""
         dt = 0.0 if self.t_prev is None else max(0.0, t - self.t_prev)
         self.t_prev = t
         events: list[str] = []
-        k_out = np.empty(3)
+        k_out = [0.0, 0.0, 0.0]
+        k_prev, phase, integral = self.k, self.phase, self.integral
+        k_bar = self._k_bar
         for i in range(3):
-            si = abs(float(s[i]))
-            eps = float(self.eps[i])
+            si = abs(s[i])
+            eps = self._eps[i]
             if not math.isfinite(si):
                 self._event(f"non-finite s on axis {i}: gain held", events)
-                k_out[i] = self.k[i]
+                k_out[i] = k_prev[i]
                 continue
-            if self.phase[i] == PHASE_BARRIER and self.barrier_fallback and \
+            if phase[i] == PHASE_BARRIER and self.barrier_fallback and \
                     si >= (1.0 - self.kappa) * eps:
                 # 8.3: leave the barrier before it turns singular; restart the integral law from
                 # at least the barrier's value at the fallback threshold.
                 kb = (1.0 - self.kappa) / self.kappa  # f_b((1-kappa) eps), = 49 for kappa = 0.02
-                self.integral[i] = max(self.integral[i], self.k[i], kb)
-                self.phase[i] = PHASE_INTEGRAL
+                integral[i] = max(integral[i], k_prev[i], kb)
+                phase[i] = PHASE_INTEGRAL
                 self._event(f"barrier fallback on axis {i}", events)
-            if self.phase[i] == PHASE_INTEGRAL:
+            if phase[i] == PHASE_INTEGRAL:
                 if si <= 0.5 * eps:
-                    self.phase[i] = PHASE_BARRIER
+                    phase[i] = PHASE_BARRIER
                     if self.t_switch[i] is None:
                         self.t_switch[i] = t
                 else:
                     if not (self.freeze_on_saturation and saturated):
                         # exp overflows past 709: the integral is then +inf, and the hold
                         # below keeps the last finite gain (spec 8.3)
-                        arg = self.sigma[i] * si
-                        rate = self.rho[i] * math.exp(arg) * si if arg < 700.0 else math.inf
-                        self.integral[i] += dt * rate
-                    k = self.integral[i]
-            if self.phase[i] == PHASE_BARRIER:
+                        arg = self._sigma[i] * si
+                        rate = self._rho[i] * math.exp(arg) * si if arg < 700.0 else math.inf
+                        integral[i] += dt * rate
+                    k = integral[i]
+            if phase[i] == PHASE_BARRIER:
                 k = si / (eps - si) if si < eps else math.inf
-            if self.k_bar is not None:
-                k = min(k, float(self.k_bar[i]))
+            if k_bar is not None:
+                k = min(k, k_bar[i])
             if not math.isfinite(k) or k < 0.0:
                 self._event(f"barrier undefined (|s| >= eps) on axis {i}: last finite gain held",
                             events)
-                k = self.k[i]
+                k = k_prev[i]
             k_out[i] = k
         self.k = k_out
-        return k_out.copy(), self.phase.copy(), events
+        return k_out, phase, events
