@@ -16,6 +16,13 @@ import numpy as np
 from .spline import CubicSpline, SplineOverflow
 
 
+def _trig(t: Any) -> tuple[Any, Any]:
+    """(sin, cos) for t: :mod:`math`'s for one float (numpy on a scalar costs ~1 us per call),
+    numpy's for arrays. numpy's float64 sin and cos give the same floats as libm's here
+    (checked on 3e5 arguments, and by bench/check_bitidentical.py's trials)."""
+    return (math.sin, math.cos) if isinstance(t, float) else (np.sin, np.cos)
+
+
 class RefSample(NamedTuple):
     """Reference at one time: pose, velocity, acceleration (each shape (3,), global frame)."""
 
@@ -40,7 +47,8 @@ class Heading:
     def eval(self, t: np.ndarray, default_omega: float) -> tuple[np.ndarray, ...]:
         w = default_omega if self.omega is None else self.omega
         arg = w * t + self.phase
-        s, c = np.sin(arg), np.cos(arg)
+        sin, cos = _trig(arg)
+        s, c = sin(arg), cos(arg)
         return (self.offset + self.amplitude * s, self.amplitude * w * c,
                 -self.amplitude * w * w * s)
 
@@ -82,9 +90,8 @@ class Trajectory(ABC):
 
     def sample(self, t: float) -> RefSample:
         """Reference at one time t [s] (scalar fast path of :meth:`sample_many`)."""
-        c = self._components(float(t))
-        return RefSample(np.array(c[0:3], dtype=float), np.array(c[3:6], dtype=float),
-                         np.array(c[6:9], dtype=float))
+        c = np.array(self._components(float(t)), dtype=float)  # one array, three views
+        return RefSample(c[0:3], c[3:6], c[6:9])
 
     def start_pose(self) -> np.ndarray:
         return self.sample(0.0).p + np.asarray(self.start_offset, dtype=float)
@@ -116,7 +123,8 @@ class Lemniscate(Trajectory):
     def _xy(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
         A, w = self.size_m, 2.0 * math.pi / self.period_s
         arg = w * t + self.phase
-        s1, c1, s2, c2 = np.sin(arg), np.cos(arg), np.sin(2 * arg), np.cos(2 * arg)
+        sin, cos = _trig(arg)
+        s1, c1, s2, c2 = sin(arg), cos(arg), sin(2 * arg), cos(2 * arg)
         return (self.center[0] + A * s1, self.center[1] + 0.5 * A * s2,
                 A * w * c1, A * w * c2,
                 -A * w * w * s1, -2.0 * A * w * w * s2)
@@ -142,7 +150,8 @@ class Circle(Trajectory):
     def _xy(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
         r, w = self.radius_m, 2.0 * math.pi / self.period_s
         arg = w * t + self.phase
-        s, c = np.sin(arg), np.cos(arg)
+        sin, cos = _trig(arg)
+        s, c = sin(arg), cos(arg)
         return (self.center[0] + r * c, self.center[1] + r * s,
                 -r * w * s, r * w * c, -r * w * w * c, -r * w * w * s)
 
