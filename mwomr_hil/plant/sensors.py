@@ -217,6 +217,7 @@ class RoomMap:
             raise SensorConfigError(["map: needs at least one finite segment"])
         object.__setattr__(self, "segments", seg)
         object.__setattr__(self, "walls", np.asarray(self.walls, dtype=float).reshape(-1, 2))
+        object.__setattr__(self, "_columns", _segment_columns(seg))
 
     # ---------------------------------------------------------------- constructors
     @classmethod
@@ -279,7 +280,7 @@ class RoomMap:
                 max_range: float = math.inf) -> np.ndarray:
         """Distance [m] from ``origin`` (2,) along each global direction in ``angles`` (B,)
         [rad] to the nearest segment; ``inf`` where nothing is hit within ``max_range``."""
-        return raycast(self.segments, origin, angles, max_range)
+        return _raycast(self._columns, origin, angles, max_range)  # type: ignore[attr-defined]
 
 
 def _pair(v: Any, key: str, errs: list[str]) -> tuple[float, float] | None:
@@ -385,26 +386,44 @@ def raycast(segments: np.ndarray, origin: Sequence[float] | np.ndarray, angles: 
     -------
     (B,) distance to the nearest hit [m], ``inf`` for none.
     """
+    return _raycast(_segment_columns(np.asarray(segments, dtype=float)), origin, angles,
+                    max_range)
+
+
+def _segment_columns(segments: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(p_x, p_y, e_x, e_y) of :func:`raycast`, each (S, 1): what a map's scans share."""
+    px, py = segments[:, 0:1], segments[:, 1:2]
+    return px, py, segments[:, 2:3] - px, segments[:, 3:4] - py
+
+
+def _raycast(cols: tuple[np.ndarray, ...], origin: Sequence[float] | np.ndarray,
+             angles: np.ndarray, max_range: float) -> np.ndarray:
+    """:func:`raycast` with the segments as :func:`_segment_columns`; the (S, B) arrays are
+    computed in place (fewer temporaries, the same operations on the same floats)."""
     ang = np.asarray(angles, dtype=float).reshape(-1)
     o = np.asarray(origin, dtype=float)
     # (S, B) layout: the nearest hit is a reduction over the (few) segments along axis 0,
     # which numpy does as S - 1 elementwise minima (along a short last axis it is ~10x slower)
     dx, dy = np.cos(ang), np.sin(ang)  # (B,)
-    px, py = segments[:, 0:1], segments[:, 1:2]  # (S, 1)
-    ex, ey = segments[:, 2:3] - px, segments[:, 3:4] - py
+    px, py, ex, ey = cols  # (S, 1)
     if o.ndim == 1:
         wx, wy = px - o[0], py - o[1]  # (S, 1)
-        num_t = wx * ey - wy * ex  # (S, 1): w x e does not depend on the ray
     else:
         wx, wy = px - o[:, 0], py - o[:, 1]  # (S, B)
-        num_t = wx * ey - wy * ex
-    den = dx * ey - dy * ex  # (S, B)
+    num_t = wx * ey - wy * ex  # w x e: (S, 1) for one origin, it does not depend on the ray
+    den = dx * ey  # (S, B)
+    den -= dy * ex
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / den
+        inv = np.divide(1.0, den)
         t = num_t * inv
-        u = (wx * dy - wy * dx) * inv
-    ok = (np.abs(den) > 1e-12) & (t > 1e-9) & (u >= -1e-12) & (u <= 1.0 + 1e-12)
-    t = np.where(ok, t, np.inf)
+        u = wx * dy
+        u -= wy * dx
+        u *= inv
+    ok = np.abs(den) > 1e-12
+    ok &= t > 1e-9
+    ok &= u >= -1e-12
+    ok &= u <= 1.0 + 1e-12
+    t[~ok] = np.inf
     r = t.min(axis=0)
     if math.isfinite(max_range):
         r[r > max_range] = np.inf
@@ -665,7 +684,7 @@ class WheelEncoders:
     def reset(self, t0_ns: int, wheel_angle: Sequence[float] | None = None) -> None:
         self._angle = [0.0] * 4 if wheel_angle is None else [float(v) for v in wheel_angle]
         self._t_ns: int | None = None
-        self._omega_prev: list[float] | None = None
+        self._omega_prev: tuple[float, ...] | None = None
         self._last_counts: list[int] | None = None
         self._last_t: int | None = None
         self._sched.reset(t0_ns)
@@ -681,24 +700,30 @@ class WheelEncoders:
              wheel_angle: Sequence[float] | None = None) -> EncoderSample | None:
         """Advance the true wheel angles to ``t_ns`` and return a sample if one is due.
         (Plain floats: this runs at every control step.)"""
-        w = [float(v) for v in omega]
+        w0, w1, w2, w3 = float(omega[0]), float(omega[1]), float(omega[2]), float(omega[3])
         if wheel_angle is not None:
             self._angle = [float(v) for v in wheel_angle]
         elif self._t_ns is not None and self._omega_prev is not None:
             hdt = 0.5 * (t_ns - self._t_ns) * 1e-9
-            wp, ang = self._omega_prev, self._angle
-            self._angle = [ang[i] + hdt * (w[i] + wp[i]) for i in range(4)]
-        self._t_ns, self._omega_prev = t_ns, w
+            p0, p1, p2, p3 = self._omega_prev
+            a0, a1, a2, a3 = self._angle
+            self._angle = [a0 + hdt * (w0 + p0), a1 + hdt * (w1 + p1), a2 + hdt * (w2 + p2),
+                           a3 + hdt * (w3 + p3)]
+        self._t_ns, self._omega_prev = t_ns, (w0, w1, w2, w3)
         if not self._sched.due(t_ns):
             return None
-        k, sc = self._k, self._scale
-        counts = [math.floor(self._angle[i] * sc[i] * k) for i in range(4)]
+        k = self._k
+        s0, s1, s2, s3 = self._scale
+        a0, a1, a2, a3 = self._angle
+        floor = math.floor
+        counts = [floor(a0 * s0 * k), floor(a1 * s1 * k), floor(a2 * s2 * k), floor(a3 * s3 * k)]
         lc, lt = self._last_counts, self._last_t
         if lc is None or lt is None or t_ns <= lt:
             speed = [0.0] * 4
         else:
             f = 1.0 / (k * (t_ns - lt) * 1e-9)
-            speed = [(counts[i] - lc[i]) * f for i in range(4)]
+            speed = [(counts[0] - lc[0]) * f, (counts[1] - lc[1]) * f, (counts[2] - lc[2]) * f,
+                     (counts[3] - lc[3]) * f]
         # the MCU keeps counting and updating its speed whether or not the frame gets through
         self._last_counts, self._last_t = counts, t_ns
         t_s = t_ns * 1e-9
@@ -715,8 +740,9 @@ def _accel_xy(theta: float, omega: Sequence[float], omega_dot: Sequence[float],
               robot: RobotParams) -> tuple[float, float]:
     """x, y rows of Eq. (8), ``Pddot = (R/4)(thetadot h'(phi) w + h(phi) wdot)``, in floats
     (``phi = theta + pi/4``; h of Eq. 5, h' = dh/dphi of Eq. 9)."""
-    w1, w2, w3, w4 = (float(v) for v in omega)
-    d1, d2, d3, d4 = (float(v) for v in omega_dot)
+    w1, w2, w3, w4 = float(omega[0]), float(omega[1]), float(omega[2]), float(omega[3])
+    d1, d2, d3, d4 = (float(omega_dot[0]), float(omega_dot[1]), float(omega_dot[2]),
+                      float(omega_dot[3]))
     phi = theta + math.pi / 4.0
     s, c = math.sin(phi), math.cos(phi)
     k = robot.R * math.sqrt(2.0) / 4.0
@@ -728,6 +754,10 @@ def _accel_xy(theta: float, omega: Sequence[float], omega_dot: Sequence[float],
     ax = k * (thd * (-c * p - s * q) + (-s * dp + c * dq))
     ay = k * (thd * (-s * p + c * q) + (c * dp + s * dq))
     return ax, ay
+
+
+#: standard normal draws an IMU takes from its generator at a time (6 per sample)
+_NORMAL_BLOCK = 600
 
 
 class Imu:
@@ -753,6 +783,11 @@ class Imu:
         self.sigma_a = cfg.accel_noise_density * math.sqrt(cfg.bandwidth)  # [m/s^2]
         self.bias_g = cfg.gyro_bias_sigma * float(rng.standard_normal())
         self._bias_a = (cfg.accel_bias_sigma * rng.standard_normal(2)).tolist()
+        # the white noise and the walks are drawn ahead, _NORMAL_BLOCK at a time: the same
+        # stream as a draw per sample (a Generator's standard_normal(n) is n single draws);
+        # not with dropouts, whose uniform draw comes between a sample's normals and the next
+        self._buf: list[float] | None = [] if cfg.dropout_prob == 0 else None
+        self._buf_i = 0
         self._t_ns: int | None = None
         self._theta: float = 0.0  # [rad] at the last sample
         self.n_sent = 0
@@ -767,6 +802,18 @@ class Imu:
         """Current accelerometer bias [m/s^2] (x_b, y_b)."""
         return np.array(self._bias_a)
 
+    def _normals(self, n: int) -> list[float]:
+        """The next n standard normal draws of this sensor's generator."""
+        buf = self._buf
+        if buf is None:
+            return self.rng.standard_normal(n).tolist()  # type: ignore[no-any-return]
+        i = self._buf_i
+        if i + n > len(buf):
+            buf = self._buf = buf[i:] + self.rng.standard_normal(_NORMAL_BLOCK).tolist()
+            i = 0
+        self._buf_i = i + n
+        return buf[i:i + n]
+
     def step(self, t_ns: int, pose: np.ndarray, velocity: np.ndarray, omega: np.ndarray,
              omega_dot: np.ndarray, robot: RobotParams = PAPER,
              accel_global: np.ndarray | None = None) -> ImuSample | None:
@@ -780,13 +827,13 @@ class Imu:
             # and the white noise
             dts = (t_ns - last) * 1e-9
             sq = math.sqrt(dts)
-            w0, w1, w2, n0, n1, n2 = self.rng.standard_normal(6).tolist()
+            w0, w1, w2, n0, n1, n2 = self._normals(6)
             self.bias_g += c.gyro_bias_walk * sq * w0
             self._bias_a = [self._bias_a[0] + c.accel_bias_walk * sq * w1,
                             self._bias_a[1] + c.accel_bias_walk * sq * w2]
             rate = (th - self._theta) / dts  # mean over the period (see the class docstring)
         else:
-            n0, n1, n2 = self.rng.standard_normal(3).tolist()
+            n0, n1, n2 = self._normals(3)
             rate = float(velocity[2])
         self._t_ns = t_ns
         self._theta = th
@@ -869,16 +916,28 @@ class Lidar:
             self._fault_i += 1
             self.n_faults += 1
         r = self.true_ranges(pose)
-        valid = np.isfinite(r) & (r >= c.range_min)
-        sig = c.range_sigma + c.range_sigma_rel * np.where(valid, r, 0.0)
-        r = np.where(valid, r + sig * self.rng.standard_normal(r.shape[0]), c.invalid_range)
+        n = r.shape[0]
+        valid = np.isfinite(r)
+        valid &= r >= c.range_min
+        # noise sigma_i = range_sigma + range_sigma_rel r_i on the valid beams, then the
+        # quantum; every beam that is invalid, dropped, or out of range after the noise reads
+        # invalid_range (in place: the same operations on the same floats as out of place)
+        sig = np.where(valid, r, 0.0)
+        sig *= c.range_sigma_rel
+        sig += c.range_sigma
+        sig *= self.rng.standard_normal(n)
+        r += sig
         if c.range_quantum > 0:
-            r = np.where(valid, np.round(r / c.range_quantum) * c.range_quantum, r)
+            r /= c.range_quantum
+            np.rint(r, out=r)  # = np.round (half to even), without its decimals wrapper
+            r *= c.range_quantum
+        bad = ~valid
         if c.dropout_prob > 0:
-            drop = self.rng.random(r.shape[0]) < c.dropout_prob
-            r[drop] = c.invalid_range
-        valid2 = (r >= c.range_min) & (r <= c.range_max)
-        r[~valid2 & valid] = c.invalid_range
+            bad |= self.rng.random(n) < c.dropout_prob
+        inside = r >= c.range_min
+        inside &= r <= c.range_max
+        bad |= ~inside
+        r[bad] = c.invalid_range
         self.n_sent += 1
         return LidarScan(t_ns, c.angle_min, c.angle_max, r, c.range_min, c.range_max,
                          self.mount_yaw, (float(c.mount_xy[0]), float(c.mount_xy[1])))
@@ -942,7 +1001,7 @@ class SensorSuite:
             if self.imu_cfg.enabled else None
         self.lidar = Lidar(self.lidar_cfg, self.room, np.random.default_rng(ss[2])) \
             if self.lidar_cfg.enabled else None
-        self._omega_prev: tuple[int, list[float]] | None = None
+        self._omega_prev: tuple[int, tuple[float, ...]] | None = None
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any] | None, seed: int = 0,
@@ -1005,16 +1064,19 @@ class SensorSuite:
                   omega: Sequence[float], omega_dot: Sequence[float] | None,
                   accel_global: Sequence[float] | None) -> ImuSample | None:
         assert self.imu is not None
+        w = (float(omega[0]), float(omega[1]), float(omega[2]), float(omega[3]))
         if omega_dot is None and accel_global is None:
             # mean wheel acceleration over the last call interval (the MPU6050's low-pass
             # filter averages over a few ms as well)
             prev = self._omega_prev
             if prev is not None and t_ns > prev[0]:
                 f = 1e9 / (t_ns - prev[0])
-                omega_dot = [(float(omega[i]) - prev[1][i]) * f for i in range(4)]
+                p = prev[1]
+                omega_dot = ((w[0] - p[0]) * f, (w[1] - p[1]) * f, (w[2] - p[2]) * f,
+                             (w[3] - p[3]) * f)
             else:
                 omega_dot = (0.0, 0.0, 0.0, 0.0)
-        self._omega_prev = (int(t_ns), [float(v) for v in omega])
+        self._omega_prev = (int(t_ns), w)
         return self.imu.step(t_ns, pose, velocity, omega,
                              (0.0, 0.0, 0.0, 0.0) if omega_dot is None else omega_dot,
                              self.robot, accel_global)
