@@ -20,7 +20,6 @@ of the latency (or a clock offset between hosts) never stops the commands.
 
 from __future__ import annotations
 
-import math
 import time
 from typing import Any, ClassVar
 
@@ -28,6 +27,7 @@ import numpy as np
 import zenoh
 
 from ..control.base import ControlOutput, Controller
+from ..experiment.runner import _bad
 from ..experiment.spec import TrialSpec
 from ..msgs import keys
 from ..msgs.codec import ns_to_time, time_to_ns
@@ -37,17 +37,15 @@ from .convert import WORLD, pose3, xytheta
 from .trial_node import TrialNode
 
 
-def _bad(name: str, v: Any, n: int) -> str | None:
-    """A reason if ``v`` is not ``n`` finite numbers, else None."""
-    try:
-        a = np.asarray(v, dtype=float)
-    except (TypeError, ValueError):
-        return f"{name} = {v!r} is not numeric"
-    if a.shape != (n,):
-        return f"{name} has shape {a.shape}, expected ({n},)"
-    if not all(map(math.isfinite, a.tolist())):
-        return f"{name} = {a.tolist()} is not finite"
-    return None
+_F64 = np.dtype(np.float64)
+
+
+def _floats(v: Any) -> list[float]:
+    """A controller output field as a list of floats (``tolist`` alone for a float64
+    array, what the controllers return)."""
+    if type(v) is np.ndarray and v.dtype == _F64:
+        return v.tolist()  # type: ignore[no-any-return]
+    return np.asarray(v, dtype=float).tolist()  # type: ignore[no-any-return]
 
 
 class ControllerNode(TrialNode):
@@ -148,26 +146,21 @@ class ControllerNode(TrialNode):
             self.fault(f"controller returned bad output at t = {t:.6g} s: {reason}")
             return
         stamp = ns_to_time(stamp_ns)
-        self.out[keys.CMD].put(WheelCommand(timestamp=stamp, seq=0,
-                                               u=np.asarray(out.u, dtype=float).tolist()))
+        self.out[keys.CMD].put(WheelCommand(timestamp=stamp, seq=0, u=_floats(out.u)))
         with self.batch():  # nobody waits for these: back to back, after the command
             self._publish_diag(stamp, ref, out, compute)
         self.step = rel // self.period_ns
 
     def _publish_diag(self, stamp: Any, ref: RefSample, out: ControlOutput, compute: int) -> None:
-        x, y, th = (float(v) for v in ref.p)
+        x, y, th = _floats(ref.p)
         self.out[keys.REF].put(ReferencePose(
             timestamp=stamp, frame_id=WORLD, pose=pose3(x, y, th), seq=0, theta=th,
-            velocity=np.asarray(ref.v, dtype=float).tolist(),
-            acceleration=np.asarray(ref.a, dtype=float).tolist()))
+            velocity=_floats(ref.v), acceleration=_floats(ref.a)))
         self.out[keys.DIAG].put(ControllerDiag(
             timestamp=stamp, seq=0, controller=self.controller.name,  # type: ignore[union-attr]
-            s=np.asarray(out.s, dtype=float).tolist(),
-            k_hat=np.asarray(out.k_hat, dtype=float).tolist(),
+            s=_floats(out.s), k_hat=_floats(out.k_hat),
             phase=[int(p) for p in np.asarray(out.phase).tolist()],
-            u_eq=np.asarray(out.u_eq, dtype=float).tolist(),
-            u_bf=np.asarray(out.u_bf, dtype=float).tolist(),
-            e=np.asarray(out.e, dtype=float).tolist(),
-            edot=np.asarray(out.edot, dtype=float).tolist(),
+            u_eq=_floats(out.u_eq), u_bf=_floats(out.u_bf), e=_floats(out.e),
+            edot=_floats(out.edot),
             saturated=[bool(b) for b in np.asarray(out.saturated).tolist()],
             feedback=self.feedback, events=list(out.events), compute_ns=compute))
