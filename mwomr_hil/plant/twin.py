@@ -248,9 +248,12 @@ class Twin:
         """Actuator: clip to ``[-u_max, u_max]``, non-finite -> 0 V (both counted)."""
         _check_len(u_cmd)
         um = self.u_max if u_max is None else u_max
+        u0, u1, u2, u3 = u_cmd.tolist() if type(u_cmd) is np.ndarray else u_cmd
+        u0, u1, u2, u3 = float(u0), float(u1), float(u2), float(u3)
+        if -um <= u0 <= um and -um <= u1 <= um and -um <= u2 <= um and -um <= u3 <= um:
+            return (u0, u1, u2, u3)  # the usual case: nothing to limit (NaN fails the test)
         out = []
-        for v in u_cmd:
-            v = float(v)
+        for v in (u0, u1, u2, u3):
             if not math.isfinite(v):
                 self.n_rejected += 1
                 v = 0.0
