@@ -70,12 +70,25 @@ class _Component:
     shape: str = "rect"
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        # the same parameters on every wheel (the usual case): evaluate one column and
+        # broadcast it, the same floats for a quarter of the work (the random component's
+        # key differs per wheel: it reduces its hashing to one row per hold interval instead)
+        if all(bool(np.all(v == v[0])) for v in self.p.values()):
+            object.__setattr__(self, "_p1", {k: v[:1] for k, v in self.p.items()})
+
     def torque(self, t: np.ndarray) -> np.ndarray:
         """Component value at times t [s], shape (len(t), 4) [N m]."""
+        p1 = self.__dict__.get("_p1")
+        if p1 is not None and self.type != "random":
+            return self._torque(t, p1) * self.mask  # (N, 1) * (4,)
+        return self._torque(t, self.p) * self.mask
+
+    def _torque(self, t: np.ndarray, p: dict[str, np.ndarray]) -> np.ndarray:
+        """The value before the wheel mask, (N, 4), or (N, 1) for parameters of shape (1,)."""
         tt = t[:, None]
-        p = self.p
         if self.type == "constant":
-            out = np.broadcast_to(p["value"], (t.shape[0], 4)).copy()
+            out = np.broadcast_to(p["value"], (t.shape[0], p["value"].shape[0])).copy()
         elif self.type == "sinusoid":
             out = p["amplitude"] * np.sin(2.0 * math.pi * p["frequency_hz"] * tt + p["phase"])
         elif self.type == "square":
@@ -91,12 +104,21 @@ class _Component:
                 dur = np.where(p["duration_s"] > 0.0, p["duration_s"], 1.0)
                 out = np.where(on, p["amplitude"] * np.sin(math.pi * tau / dur), 0.0)
         else:  # random: uniform in [-bound, bound], constant per hold interval
+            p1 = self.__dict__.get("_p1")
+            if p1 is not None:  # one hold_s: hash each interval of t once
+                n1, inv = np.unique(np.floor(tt / p1["hold_s"]).astype(np.int64),
+                                    return_inverse=True)
+                return self._random(n1[:, None].view(np.uint64), p)[inv.reshape(-1)]
             n = np.floor(tt / p["hold_s"]).astype(np.int64).view(np.uint64)  # (N, 4)
-            key = _splitmix64(_splitmix64(_u64(self.seed)) ^ np.arange(4, dtype=np.uint64))
-            hsh = _splitmix64(_splitmix64(key[None, :] ^ n) ^ n)
-            unit = (hsh >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)  # [0,1)
-            out = p["bound"] * (2.0 * unit - 1.0)
-        return out * self.mask
+            out = self._random(n, p)
+        return out
+
+    def _random(self, n: np.ndarray, p: dict[str, np.ndarray]) -> np.ndarray:
+        """The random component's value in the hold intervals n (uint64, (M, 4) or (M, 1))."""
+        key = _splitmix64(_splitmix64(_u64(self.seed)) ^ np.arange(4, dtype=np.uint64))
+        hsh = _splitmix64(_splitmix64(key[None, :] ^ n) ^ n)
+        unit = (hsh >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)  # [0,1)
+        return p["bound"] * (2.0 * unit - 1.0)  # type: ignore[no-any-return]
 
     def bound(self) -> np.ndarray:
         """max_t |component| per wheel [N m]."""
