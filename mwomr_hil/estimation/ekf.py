@@ -318,9 +318,10 @@ class Ekf:
         self._gated_run = 0
 
     # ---------------------------------------------------------------- prediction
-    def _FQ(self, dt_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """F, F^T and the discrete process noise Q over dt (cached per dt: the sample periods
-        recur)."""
+    def _FQ(self, dt_ns: int) -> tuple[np.ndarray, ...]:
+        """F, F^T and the discrete process noise Q over dt, and their pose blocks ``F[0:3]``,
+        ``F^T[:, 0:3]``, ``Q[0:3, 0:3]`` (contiguous copies; :meth:`output`), cached per dt:
+        the sample periods recur."""
         fq = self._fq_cache.get(dt_ns)
         if fq is not None:
             return fq
@@ -338,15 +339,20 @@ class Ekf:
         F[0, 3] = F[1, 4] = F[2, 5] = dt
         if len(self._fq_cache) > 256:
             self._fq_cache.clear()
-        fq = (F, np.ascontiguousarray(F.T), Q)
+        Ft = np.ascontiguousarray(F.T)
+        fq = (F, Ft, Q, F[0:3].copy(), Ft[:, 0:3].copy(), Q[0:3, 0:3].copy())
         self._fq_cache[dt_ns] = fq
         return fq
 
     def _propagate(self, x: np.ndarray, P: np.ndarray, dt_ns: int
                    ) -> tuple[np.ndarray, np.ndarray]:
-        """``x' = F x``, ``P' = F P F^T + Q``, F = [[I3, dt I3, 0], [0, I3, 0], [0, 0, 1]]."""
-        F, Ft, Q = self._FQ(dt_ns)
-        return F @ x, F @ P @ Ft + Q
+        """``x' = F x``, ``P' = F P F^T + Q``, F = [[I3, dt I3, 0], [0, I3, 0], [0, 0, 1]].
+        (``np.dot``, not ``@``: the same BLAS calls, the same floats, a microsecond less of
+        dispatch.)"""
+        F, Ft, Q = self._FQ(dt_ns)[0:3]
+        Pn = np.dot(np.dot(F, P), Ft)
+        Pn += Q
+        return np.dot(F, x), Pn
 
     def _predict(self, t_ns: int) -> None:
         assert self.t_ns is not None
@@ -366,6 +372,22 @@ class Ekf:
             x, P = self._propagate(x, P, int(t_ns) - t)
             t = int(t_ns)
         return Estimate(t, x[0:3].copy(), x[3:6].copy(), P[0:6, 0:6].copy(), float(x[6]))
+
+    def output(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What a controller step needs of :meth:`estimate` (``t_ns`` not before the filter's
+        time): pose, global velocity and the pose's 3x3 covariance, the same floats as
+        ``estimate(t_ns)``'s ``pose``, ``velocity`` and ``covariance[0:3, 0:3]``, with the
+        covariance propagated by the pose block of F alone (``F[0:3] P F[0:3]^T + Q[0:3, 0:3]``:
+        every element is the same BLAS dot product as in the full ``F P F^T``)."""
+        x, P, t = self.x, self.P, self.t_ns
+        if t is None or t_ns <= t:
+            e = self.estimate(t_ns)
+            return e.pose, e.velocity, e.covariance[0:3, 0:3].copy()
+        F, _, _, F3, Ft3, Q3 = self._FQ(t_ns - t)
+        xn = np.dot(F, x)  # a new array: the views do not alias the filter's state
+        C = np.dot(np.dot(F3, P), Ft3)
+        C += Q3
+        return xn[0:3], xn[3:6], C
 
     def pose_at(self, t_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
         """Pose [m, m, rad] and its 3x3 covariance at ``t_ns``, from the history for a past

@@ -568,6 +568,12 @@ class EkfEstimator:
         self._flush()
         return self.ekf.estimate(int(t_ns))
 
+    def output(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pose, global velocity and the pose's 3x3 covariance at ``t_ns``: the same floats
+        as :meth:`estimate`, for a control step (:meth:`Ekf.output`)."""
+        self._flush()
+        return self.ekf.output(int(t_ns))
+
     def health(self) -> dict[str, Any]:
         """All counters (front end and filter), for the node's status and the report."""
         d: dict[str, Any] = dict(self.counters)

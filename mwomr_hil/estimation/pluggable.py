@@ -157,9 +157,9 @@ class EkfPlugin:
         return None
 
     def _estimate(self, t_ns: int) -> EkfPluginEstimate:
-        est = self.est.estimate(t_ns)
+        pose, vel, cov = self.est.output(t_ns)
         self._step_t = t_ns
-        return EkfPluginEstimate(t_ns, est.pose, est.velocity, est.covariance[0:3, 0:3].copy())
+        return EkfPluginEstimate(t_ns, pose, vel, cov)
 
     def end_of_step(self, t_ns: int) -> EkfPluginEstimate | None:
         """The estimate for control step ``t_ns`` (all its samples are in); None if
