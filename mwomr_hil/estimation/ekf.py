@@ -247,7 +247,7 @@ class UpdateResult:
 class _Meas:
     t_ns: int
     kind: str  # "odom", "gyro", "pose"
-    z: np.ndarray
+    z: np.ndarray | list[float]  # odom_gyro: a list (its update works in floats)
     R: np.ndarray
     rows: tuple[int, ...]  # selected rows of the full measurement
     gate: float  # threshold on d^2 (odom_gyro: of the odometry block)
@@ -289,8 +289,13 @@ class Ekf:
         self._last_stamp: dict[str, int] = {}
         self._gated_run = 0
         self._seq = 0
-        self._fq_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._fq_cache: dict[int, tuple[np.ndarray, ...]] = {}
         self._rows_cache: dict[tuple, tuple[int, ...]] = {}
+        self._history_ns = int(self.cfg.history_s * 1e9)
+        #: H of the full odom_gyro update, rows 2-3 constant, rows 0-1 set per update (a
+        #: buffer: filling six numbers costs a fifth of building the array; nothing keeps it)
+        self._H4 = np.zeros((4, NX))
+        self._H4[2, 5] = self._H4[3, 5] = self._H4[3, 6] = 1.0
 
     # ---------------------------------------------------------------- lifecycle
     @property
@@ -347,19 +352,12 @@ class Ekf:
     def _propagate(self, x: np.ndarray, P: np.ndarray, dt_ns: int
                    ) -> tuple[np.ndarray, np.ndarray]:
         """``x' = F x``, ``P' = F P F^T + Q``, F = [[I3, dt I3, 0], [0, I3, 0], [0, 0, 1]].
-        (``np.dot``, not ``@``: the same BLAS calls, the same floats, a microsecond less of
-        dispatch.)"""
+        (``ndarray.dot``, not ``@``: the same BLAS calls, the same floats, a microsecond less
+        of dispatch.)"""
         F, Ft, Q = self._FQ(dt_ns)[0:3]
-        Pn = np.dot(np.dot(F, P), Ft)
+        Pn = F.dot(P).dot(Ft)
         Pn += Q
-        return np.dot(F, x), Pn
-
-    def _predict(self, t_ns: int) -> None:
-        assert self.t_ns is not None
-        if t_ns <= self.t_ns:
-            return
-        self.x, self.P = self._propagate(self.x, self.P, t_ns - self.t_ns)
-        self.t_ns = int(t_ns)
+        return F.dot(x), Pn
 
     def estimate(self, t_ns: int | None = None) -> Estimate:
         """The estimate at ``t_ns`` (predicted forward without changing the filter; a time
@@ -384,8 +382,8 @@ class Ekf:
             e = self.estimate(t_ns)
             return e.pose, e.velocity, e.covariance[0:3, 0:3].copy()
         F, _, _, F3, Ft3, Q3 = self._FQ(t_ns - t)
-        xn = np.dot(F, x)  # a new array: the views do not alias the filter's state
-        C = np.dot(np.dot(F3, P), Ft3)
+        xn = F.dot(x)  # a new array: the views do not alias the filter's state
+        C = F3.dot(P).dot(Ft3)
         C += Q3
         return xn[0:3], xn[3:6], C
 
@@ -444,7 +442,7 @@ class Ekf:
         Rf = np.zeros((n + 1, n + 1))
         Rf[:n, :n] = Rs
         Rf[n, n] = v
-        return self._submit("odom_gyro", t, np.array(zs + [g]), Rf, rows, gate_probability,
+        return self._submit("odom_gyro", t, zs + [g], Rf, rows, gate_probability,
                             "odom", gyro_gate_probability, "gyro")
 
     def update_pose(self, t_ns: int, pose: Sequence[float], cov: Any,
@@ -513,14 +511,14 @@ class Ekf:
             return self._invalid(source, "covariance_not_positive_definite")
         return t_ns, zs, Rs, rows
 
-    def _submit(self, kind: str, t_ns: int, z: np.ndarray, R: np.ndarray,
+    def _submit(self, kind: str, t_ns: int, z: np.ndarray | list[float], R: np.ndarray,
                 rows: tuple[int, ...], p_gate: float, source: str,
                 p_gate2: float = 1.0, source2: str = "") -> UpdateResult:
         """A validated measurement (finite, right shapes, R symmetric positive definite):
         stamp checks, then apply now, replay, or drop as late. The front end
         (:class:`~mwomr_hil.estimation.estimator.EkfEstimator`) calls this directly with
         measurements it built itself. ``odom_gyro``: ``source2``/``p_gate2`` are the gyro
-        row's (the last row of z and R)."""
+        row's (the last row of z and R), and z is a list of floats."""
         if self.t_ns is None:
             return self._invalid(source, "not_initialised")
         srcs = (source, source2) if source2 else (source,)
@@ -564,7 +562,11 @@ class Ekf:
 
     def _apply(self, m: _Meas) -> UpdateResult:
         """Predict to m's stamp and apply it (gated)."""
-        self._predict(m.t_ns)
+        t = self.t_ns
+        assert t is not None
+        if m.t_ns > t:  # predict to its stamp
+            self.x, self.P = self._propagate(self.x, self.P, m.t_ns - t)
+            self.t_ns = int(m.t_ns)
         x, P = self.x, self.P
         if m.kind == "odom_gyro":
             return self._apply_odom_gyro(m, x, P)
@@ -646,17 +648,23 @@ class Ekf:
             S^-1 = [[S_oo^-1 + a a^T / s, -a / s], [-a^T / s, 1 / s]],  a = S_oo^-1 S_og
 
         then ``K = P H^T S^-1`` and the Joseph form, as for every update. (Plain floats for
-        the small parts: a numpy call costs about a microsecond whatever its size.)"""
+        the small parts: a numpy call costs about a microsecond whatever its size; the
+        products are ``ndarray.dot``, the same BLAS calls as ``np.dot`` without its
+        dispatch.)"""
         th, vx, vy, w, b = x[2:7].tolist()
         c, s = math.cos(th), math.sin(th)
         vxb, vyb = c * vx + s * vy, -s * vx + c * vy
         rows = m.rows
         no = len(rows)
-        zl = m.z.tolist()
-        if no == 3:
-            H = np.array(((0.0, 0.0, vyb, c, s, 0.0, 0.0), (0.0, 0.0, -vxb, -s, c, 0.0, 0.0),
-                          (0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0),
-                          (0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0)))
+        zl = m.z
+        if no == 3:  # H = [[0, 0, vyb, c, s, 0, 0], [0, 0, -vxb, -s, c, 0, 0], e5, e5 + e6]
+            H = self._H4
+            H[0, 2] = vyb
+            H[0, 3] = c
+            H[0, 4] = s
+            H[1, 2] = -vxb
+            H[1, 3] = -s
+            H[1, 4] = c
             nu = [zl[0] - vxb, zl[1] - vyb, zl[2] - w, zl[3] - w - b]
         else:
             full = (((0.0, 0.0, vyb, c, s, 0.0, 0.0), vxb),
@@ -664,8 +672,8 @@ class Ekf:
                     ((0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0), w))
             H = np.array([full[r][0] for r in rows] + [(0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0)])
             nu = [zl[i] - full[r][1] for i, r in enumerate(rows)] + [zl[no] - w - b]
-        PHt = np.dot(P, H.T)  # (7, n+1)
-        S = np.dot(H, PHt)
+        PHt = P.dot(H.T)  # (7, n+1)
+        S = H.dot(PHt)
         S += m.R
         Sl = S.tolist()
         sg = Sl[no][no]
@@ -724,11 +732,11 @@ class Ekf:
             H, PHt, R, Si, nu = H[no:], PHt[:, no:], m.R[no:, no:], [[1.0 / sg]], nu[no:]
         else:
             return UpdateResult("gated", d2o, m.gate, parts=("gated", "gated"))
-        K = np.dot(PHt, Si)  # K = P H^T S^-1
-        self.x = x + np.dot(K, nu)  # a new array: history snapshots keep references
-        IKH = _I - np.dot(K, H)  # Joseph form, see _apply
-        Pn = np.dot(np.dot(IKH, P), IKH.T)
-        Pn += np.dot(np.dot(K, R), K.T)
+        K = PHt.dot(Si)  # K = P H^T S^-1
+        self.x = x + K.dot(nu)  # a new array: history snapshots keep references
+        IKH = _I - K.dot(H)  # Joseph form, see _apply
+        Pn = IKH.dot(P).dot(IKH.T)
+        Pn += K.dot(R).dot(K.T)
         Pn = Pn + Pn.T
         Pn *= 0.5
         self.P = Pn
@@ -753,7 +761,7 @@ class Ekf:
         # x and P are never modified in place (every step makes new arrays), so the snapshot
         # can keep references
         self._hist.append(_Snap(self.t_ns, self.x, self.P, m, self._gated_run, status))
-        horizon = self.t_ns - int(self.cfg.history_s * 1e9)
+        horizon = self.t_ns - self._history_ns
         while len(self._hist) > 1 and self._hist[0].t_ns < horizon:
             self._base = self._hist.popleft()
 

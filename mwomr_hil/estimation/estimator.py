@@ -319,7 +319,7 @@ class EkfEstimator:
         """Wheel encoder sample: cumulative ``counts`` (preferred) and/or ``omega``
         [rad/s], wheels 1..4. Returns True if it was fused."""
         src = "encoders"
-        self.counters[f"{src}.received"] += 1
+        self.counters["encoders.received"] += 1
         if not self.cfg.odom.enabled:
             return False
         try:
@@ -350,8 +350,9 @@ class EkfEstimator:
                 return False  # the first sample only sets the baseline
             dt = (t_ns - prev[0]) * 1e-9
             q = 2.0 * math.pi / cpr  # [rad/count]
-            pc = prev[1]
-            speed = [(c[i] - pc[i]) * q / dt for i in range(4)]  # [rad/s] interval mean
+            (p1, p2, p3, p4), (c1, c2, c3, c4) = prev[1], c
+            speed = [(c1 - p1) * q / dt, (c2 - p2) * q / dt, (c3 - p3) * q / dt,
+                     (c4 - p4) * q / dt]  # [rad/s] interval mean
             quant_var = (q / dt) ** 2 / 6.0  # two truncations, each uniform on [0, q)
             stamp = t_ns - (t_ns - prev[0]) // 2 if cfg.stamp == "midpoint" else t_ns
         elif omega is not None:
@@ -368,16 +369,17 @@ class EkfEstimator:
             stamp = t_ns
         else:
             return self._bad(src, "empty")
-        if max(abs(v) for v in speed) > cfg.max_wheel_speed:
+        if max(map(abs, speed)) > cfg.max_wheel_speed:
             return self._bad(src, "implausible_speed")
-        var = [quant_var + (cfg.speed_sigma + cfg.speed_sigma_rel * abs(v)) ** 2 for v in speed]
+        ss, sr = cfg.speed_sigma, cfg.speed_sigma_rel
+        var = [quant_var + (ss + sr * abs(v)) ** 2 for v in speed]
         g = cfg.consistency_gate
         suspect = False
         if g > 0.0:  # the redundant wheel equation (see OdomFusion.consistency_gate)
             r = speed[0] + speed[1] - speed[2] - speed[3]
             suspect = r * r > g * g * (var[0] + var[1] + var[2] + var[3])
             if suspect:
-                self.counters[f"{src}.suspect"] += 1
+                self.counters["encoders.suspect"] += 1
         z, R = self._odom_from_speeds(speed, var)
         if suspect:  # its yaw rate and variance, for the gyro check (_odom_rejected)
             if len(self._suspects) >= 8:
@@ -454,10 +456,13 @@ class EkfEstimator:
     def _submit_odom_gyro(self, stamp: int, odom: tuple[list, list],
                           gyro: tuple[float, float]) -> bool:
         z, R = odom
-        n = len(z)
-        Rf = [row + [0.0] for row in R]
-        Rf.append([0.0] * n + [gyro[1]])
-        return self.ekf._submit("odom_gyro", stamp, np.array(z + [gyro[0]]), np.array(Rf),
+        if len(z) == 3:  # R = blockdiag(R_odom, r_g), from a flat tuple (the cheapest array)
+            (a, b, c), (d, e, f), (g, h, i) = R
+            Rf = np.array((a, b, c, 0.0, d, e, f, 0.0, g, h, i, 0.0, 0.0, 0.0, 0.0,
+                           gyro[1])).reshape(4, 4)
+        else:
+            Rf = np.array([row + [0.0] for row in R] + [[0.0] * len(z) + [gyro[1]]])
+        return self.ekf._submit("odom_gyro", stamp, z + [gyro[0]], Rf,
                                 self._odom_rows, self.cfg.odom.gate_probability, "odom",
                                 self.cfg.gyro.gate_probability, "gyro").accepted
 
@@ -484,7 +489,7 @@ class EkfEstimator:
     def on_imu(self, t_ns: int, gyro_z: float, accel: Sequence[float] | None = None) -> bool:
         """IMU sample: gyro z [rad/s] (accel x, y [m/s^2] is checked but not fused)."""
         src = "imu"
-        self.counters[f"{src}.received"] += 1
+        self.counters["imu.received"] += 1
         if not self.cfg.gyro.enabled:
             return False
         try:
