@@ -184,6 +184,16 @@ def _positive_definite(A: list[list[float]]) -> bool:
         return False
 
 
+def _symmetrised(A: np.ndarray) -> np.ndarray:
+    """``(A + A^T) / 2`` as a new array, the same floats as ``(A + A.T) * 0.5`` (IEEE addition
+    commutes) at two thirds of its cost: the transpose is copied to contiguous memory first,
+    so the addition runs over two contiguous operands."""
+    out = A.T.copy()
+    out += A
+    out *= 0.5
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -583,9 +593,7 @@ class Ekf:
             IKH[:, 5] -= K
             IKH[:, 6] -= K
             Pn = IKH @ P @ IKH.T + float(m.R[0, 0]) * np.outer(K, K)  # Joseph form, see below
-            Pn += Pn.T
-            Pn *= 0.5
-            self.P = Pn
+            self.P = _symmetrised(Pn)
             return UpdateResult("accepted", d2, m.gate)
         full = len(m.rows) == 3
         rows = list(m.rows)
@@ -632,9 +640,7 @@ class Ekf:
         # where the short form (I - K H) P slowly loses both (Bucy & Joseph 1968).
         IKH = _I - K @ H
         Pn = IKH @ P @ IKH.T + K @ m.R @ K.T
-        Pn += Pn.T
-        Pn *= 0.5
-        self.P = Pn
+        self.P = _symmetrised(Pn)
         return UpdateResult("accepted", d2, m.gate)
 
     def _apply_odom_gyro(self, m: _Meas, x: np.ndarray, P: np.ndarray) -> UpdateResult:
@@ -707,10 +713,10 @@ class Ekf:
                 return UpdateResult("invalid", d2o, m.gate, parts=("invalid", "invalid"))
             r = 1.0 / sc
             p0, p1, p2 = q0 * r, q1 * r, q2 * r
-            Si = [[a00 + q0 * p0, a01 + q0 * p1, a02 + q0 * p2, -p0],
-                  [a01 + q1 * p0, a11 + q1 * p1, a12 + q1 * p2, -p1],
-                  [a02 + q2 * p0, a12 + q2 * p1, a22 + q2 * p2, -p2],
-                  [-p0, -p1, -p2, r]]
+            Si = np.array((a00 + q0 * p0, a01 + q0 * p1, a02 + q0 * p2, -p0,  # (flat: the
+                           a01 + q1 * p0, a11 + q1 * p1, a12 + q1 * p2, -p1,  # cheapest array)
+                           a02 + q2 * p0, a12 + q2 * p1, a22 + q2 * p2, -p2,
+                           -p0, -p1, -p2, r)).reshape(4, 4)
             R = m.R
         elif ok_o and ok_g:
             parts = ("accepted", "accepted")
@@ -737,9 +743,7 @@ class Ekf:
         IKH = _I - K.dot(H)  # Joseph form, see _apply
         Pn = IKH.dot(P).dot(IKH.T)
         Pn += K.dot(R).dot(K.T)
-        Pn = Pn + Pn.T
-        Pn *= 0.5
-        self.P = Pn
+        self.P = _symmetrised(Pn)
         return UpdateResult("accepted", d2o, m.gate, parts=parts)
 
     def _reset_pose(self, m: _Meas) -> None:
