@@ -153,20 +153,13 @@ def _solve3l(H: Sequence[Sequence[float]], g: Sequence[float]
             (C * g0 + F * g1 + I * g2) * r)
 
 
-def _inv3(H: np.ndarray) -> np.ndarray | None:
-    """Inverse of a symmetric 3x3 (adjugate, :func:`.sym3.inv_sym3`); None if singular or
-    not finite."""
-    (a, b, c), (_, e, f), (_, _, i) = H.tolist()
-    m = inv_sym3(a, b, c, e, f, i)
-    return None if m is None else np.array(m)
-
-
-def _min_eig3(H: np.ndarray) -> float:
+def _min_eig3(H: Sequence[Sequence[float]]) -> float:
     """Smallest eigenvalue of a symmetric 3x3 (closed form: O. K. Smith, "Eigenvalues of a
     symmetric 3 x 3 matrix", CACM 4(4), 1961): with ``q = tr(H)/3``,
     ``p = sqrt(tr((H - qI)^2) / 6)`` and ``phi = acos(det((H - qI)/p) / 2) / 3``, the
-    eigenvalues are ``q + 2 p cos(phi + 2 pi k / 3)``; the smallest is k = 1."""
-    (a, b, c), (_, e, f), (_, _, i) = H.tolist()
+    eigenvalues are ``q + 2 p cos(phi + 2 pi k / 3)``; the smallest is k = 1. (Plain
+    floats, nested sequences: the 3x3 comes from the moments, also in floats.)"""
+    (a, b, c), (_, e, f), (_, _, i) = H
     p1 = b * b + c * c + f * f
     q = (a + e + i) / 3.0
     if p1 == 0.0:  # diagonal
@@ -191,20 +184,52 @@ def _median(a: np.ndarray) -> float:
     return float((p[k1] + p[k2]) / 2.0)
 
 
-def scan_to_body_points(scan: ScanLike) -> tuple[np.ndarray, int]:
+def _huber_weights(ar: np.ndarray, inl: np.ndarray, h: float) -> np.ndarray:
+    """Huber weights of the absolute residuals ``ar`` [m], zero outside ``inl``: 1 up to
+    ``h``, ``h / |r|`` beyond; written ``min(h / max(|r|, 1e-12), 1)``, the same floats as
+    ``where(|r| <= h, 1, h / max(|r|, 1e-12))`` (``h / |r| >= 1`` exactly when ``|r| <= h``) in
+    two ufuncs fewer."""
+    w = np.maximum(ar, 1e-12)
+    np.divide(h, w, out=w)
+    np.minimum(w, 1.0, out=w)
+    w *= inl
+    return w
+
+
+def _beam_trig(n: int, angle_min: float, angle_increment: float, mount_yaw: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """``cos`` and ``sin`` of every beam's bearing in the body frame,
+    ``angle_min + i angle_increment + mount_yaw``, i < n."""
+    a = angle_min + angle_increment * np.arange(n)
+    a = a + mount_yaw
+    return np.cos(a), np.sin(a)
+
+
+def scan_to_body_points(scan: ScanLike, trig: dict[tuple, tuple[np.ndarray, np.ndarray]]
+                        | None = None) -> tuple[np.ndarray, int]:
     """Valid beams of ``scan`` as points in the body frame (N, 2) [m], and the number of
     invalid beams (non-finite, or outside ``[range_min, range_max]``; 0 is RPLIDAR's
-    'no return')."""
+    'no return'). ``trig``: a cache of the beams' cos/sin per scan geometry (a lidar's
+    geometry does not change; the trigonometry is a third of this function's cost): the
+    same floats as computing them for the valid beams only (an elementwise ufunc)."""
     r = np.asarray(scan.ranges, dtype=float).reshape(-1)
-    a = scan.angle_min + scan.angle_increment * np.arange(r.shape[0])
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(r) & (r >= max(scan.range_min, 1e-9)) & (r <= scan.range_max)
-    r, a = r[ok], a[ok] + scan.mount_yaw
+    n = r.shape[0]
+    key = (n, float(scan.angle_min), float(scan.angle_increment), float(scan.mount_yaw))
+    cs = None if trig is None else trig.get(key)
+    if cs is None:
+        cs = _beam_trig(*key)
+        if trig is not None:
+            if len(trig) > 8:
+                trig.clear()
+            trig[key] = cs
+    # comparisons with NaN give False without a warning (numpy >= 1.x), no errstate needed
+    ok = np.isfinite(r) & (r >= max(scan.range_min, 1e-9)) & (r <= scan.range_max)
+    r = r[ok]
     mx, my = float(scan.mount_xy[0]), float(scan.mount_xy[1])
     pts = np.empty((r.shape[0], 2))
-    pts[:, 0] = mx + r * np.cos(a)
-    pts[:, 1] = my + r * np.sin(a)
-    return pts, int((~ok).sum())
+    pts[:, 0] = mx + r * cs[0][ok]
+    pts[:, 1] = my + r * cs[1][ok]
+    return pts, n - int(np.count_nonzero(ok))
 
 
 class LidarLocalizer:
@@ -222,29 +247,45 @@ class LidarLocalizer:
         ln = np.sqrt(self._len2)
         self._n = np.stack([-e[:, 1] / ln, e[:, 0] / ln], axis=1)  # (S, 2) unit normals
         self._nc = np.einsum("ij,ij->i", self._n, self._a)  # (S,) n . a
+        self._nx, self._ny = self._n[:, 0].copy(), self._n[:, 1].copy()  # (S,) contiguous
+        # (S, 1) columns: the association works on (S, N) arrays, whose long axis is the
+        # contiguous one (an (N, S) broadcast over four columns costs twice as much)
+        self._ax, self._ay = self._a[:, 0:1].copy(), self._a[:, 1:2].copy()
+        self._ex, self._ey = e[:, 0:1].copy(), e[:, 1:2].copy()
+        self._il2 = self._inv_len2[:, None].copy()
         self.n_fits = 0
         self.n_rejected = 0
         self._rows = np.arange(0)
+        self._trig: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
     def _associate(self, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest segment of each world point (px, py) (N,): its index and the distance [m]
-        (point-to-segment: the projection is clamped to the segment's ends)."""
-        wx = px[:, None] - self._a[:, 0]  # (N, S)
-        wy = py[:, None] - self._a[:, 1]
-        ex, ey = self._e[:, 0], self._e[:, 1]
-        u = np.clip((wx * ex + wy * ey) * self._inv_len2, 0.0, 1.0)
+        (point-to-segment: the projection ``u = clip(w . e / |e|^2, 0, 1)`` is clamped to the
+        segment's ends). Arrays are (S, N); ``max`` then ``min`` is ``clip`` (np.clip's
+        Python wrapper costs more than both ufuncs; the two differ only in the sign of a
+        zero u, which moves nothing: ``w - 0 e = w``)."""
+        ex, ey = self._ex, self._ey
+        wx = px - self._ax  # (S, N)
+        wy = py - self._ay
+        u = wx * ex
+        u += wy * ey
+        u *= self._il2
+        np.maximum(u, 0.0, out=u)
+        np.minimum(u, 1.0, out=u)
         wx -= u * ex
         wy -= u * ey
-        d2 = wx * wx + wy * wy
-        j = d2.argmin(axis=1)
+        wx *= wx
+        wy *= wy
+        wx += wy  # d^2
+        j = wx.argmin(axis=0)
         n = j.shape[0]
         if self._rows.shape[0] != n:
             self._rows = np.arange(n)
-        return j, np.sqrt(d2[self._rows, j])  # (a reduction along the short axis is slower)
+        return j, np.sqrt(wx.take(j * n + self._rows))
 
     def fit(self, scan: ScanLike, prior: Sequence[float]) -> ScanFit:
         """Fit ``scan`` starting from ``prior`` = [x, y, theta] [m, m, rad]."""
-        pts, n_invalid = scan_to_body_points(scan)
+        pts, n_invalid = scan_to_body_points(scan, self._trig)
         return self.fit_points(pts, prior, n_invalid)
 
     def fit_points(self, pts: np.ndarray, prior: Sequence[float], n_invalid: int = 0) -> ScanFit:
@@ -253,21 +294,23 @@ class LidarLocalizer:
         self.n_fits += 1
         prior = np.asarray(prior, dtype=float).reshape(3)
         n = int(pts.shape[0])
-        nan_cov = np.full((3, 3), np.nan)
 
         def reject(code: str, reason: str, **kw: Any) -> ScanFit:
             self.n_rejected += 1
-            return ScanFit(False, kw.pop("pose", prior.copy()), kw.pop("cov", nan_cov),
+            cov = kw.pop("cov", None)
+            return ScanFit(False, kw.pop("pose", prior.copy()),
+                           np.full((3, 3), np.nan) if cov is None else cov,
                            kw.pop("rms", math.nan), kw.pop("frac", 0.0), n, n_invalid,
                            kw.pop("n_in", 0), kw.pop("it", 0), kw.pop("info", 0.0), reason,
                            code)
 
-        if not np.all(np.isfinite(prior)):
+        x, y, th = prior.tolist()
+        isf = math.isfinite
+        if not (isf(x) and isf(y) and isf(th)):
             return reject("non_finite_prior", "non-finite prior")
         if n < c.min_points:
             return reject("too_few_points", f"too few valid beams ({n} < {c.min_points})")
-        bx, by = pts[:, 0], pts[:, 1]
-        x, y, th = float(prior[0]), float(prior[1]), float(prior[2])
+        bx, by = pts[:, 0].copy(), pts[:, 1].copy()  # contiguous: every product is on them
         gate = c.gate_max
         converged = False
         it = 0
@@ -292,7 +335,7 @@ class LidarLocalizer:
                 py = y + (st * bx + ct * by)
                 jj, dist = self._associate(px, py)
                 n_assoc += 1
-                nx, ny = self._n[jj, 0], self._n[jj, 1]
+                nx, ny = self._nx[jj], self._ny[jj]
                 k = self._nc[jj]
                 r = nx * px + ny * py - k  # signed [m]
                 inl = dist < gate
@@ -304,14 +347,14 @@ class LidarLocalizer:
                 # next gate: a few robust sigmas of the inlier residuals
                 mad = _median(ar[inl])
                 gate = min(c.gate_max, max(c.gate_min, c.gate_sigmas * 1.4826 * mad))
-                w = np.where(ar <= c.huber, 1.0, c.huber / np.maximum(ar, 1e-12)) * inl
+                w = _huber_weights(ar, inl, c.huber)
                 M = np.array((nx, ny, nx * bx + ny * by, ny * bx - nx * by, k))  # (5, N)
                 mo = np.dot(M * w, M.T).tolist()  # weighted moments sum_i w_i M_i M_i^T
                 ax, ay, ath = wx, wy, wth = x, y, th
             elif x != wx or y != wy or th != wth:  # refresh the weights at the new pose
                 ct, st = math.cos(th), math.sin(th)
                 ar = np.abs(np.dot((x, y, ct, st, -1.0), M))
-                w = np.where(ar <= c.huber, 1.0, c.huber / np.maximum(ar, 1e-12)) * inl
+                w = _huber_weights(ar, inl, c.huber)
                 mo = np.dot(M * w, M.T).tolist()
                 wx, wy, wth = x, y, th
             (Sxx, Sxy, Sxa, Sxg, Sxk), (_, Syy, Sya, Syg, Syk), (_, _, Saa, Sag, Sak), \
@@ -348,7 +391,7 @@ class LidarLocalizer:
         py = y + (st * bx + ct * by)
         jj, dist = self._associate(px, py)
         n_assoc += 1
-        nx, ny = self._n[jj, 0], self._n[jj, 1]
+        nx, ny = self._nx[jj], self._ny[jj]
         M = np.array((nx, ny, nx * bx + ny * by, ny * bx - nx * by, self._nc[jj]))
         r = np.dot((x, y, ct, st, -1.0), M)
         ar = np.abs(r)
@@ -357,11 +400,11 @@ class LidarLocalizer:
         pose = np.array([x, y, th])
         if m < 3:
             return reject("no_inliers", "no inliers at the solution", pose=pose, it=it)
-        wi = np.where(ar <= c.huber, 1.0, c.huber / np.maximum(ar, 1e-12)) * inl
+        wi = _huber_weights(ar, inl, c.huber)
         mi = np.dot(M * inl, M.T).tolist()  # sum over the inliers of M M^T
         mw = np.dot(M * wi, M.T).tolist()  # ... Huber-weighted
         v = (x, y, ct, st, -1.0)
-        rr = sum(v[i] * mi[i][j] * v[j] for i in range(5) for j in range(5))  # sum r_i^2
+        rr = sum([v[i] * mi[i][j] * v[j] for i in range(5) for j in range(5)])  # sum r_i^2
         rms = float(math.sqrt(max(rr, 0.0) / m))
         frac = m / n
 
@@ -371,14 +414,16 @@ class LidarLocalizer:
             h22 = st * st * mo[2][2] - 2.0 * st * ct * mo[2][3] + ct * ct * mo[3][3]
             return ((mo[0][0], mo[0][1], h02), (mo[0][1], mo[1][1], h12), (h02, h12, h22))
 
-        Hn = np.array(normal(mi)) / m
-        info = _min_eig3(Hn)
+        info = _min_eig3([[v / m for v in row] for row in normal(mi)])  # of J^T J / m
         if not math.isfinite(info):  # pragma: no cover
             info = 0.0
-        Hw = np.array(normal(mw))
+        (a, b, cc), (_, e, f), (_, _, i) = normal(mw)
         s = max(rms, c.sigma_floor)
-        Hi = _inv3(Hw)
-        cov = nan_cov if Hi is None else (c.cov_scale * s * s) * Hi
+        Hi = inv_sym3(a, b, cc, e, f, i)
+        sc = c.cov_scale * s * s
+        covl = None if Hi is None else [[sc * v for v in row] for row in Hi]
+        cov_ok = covl is not None and all(isf(v) for row in covl for v in row)
+        cov = np.full((3, 3), np.nan) if covl is None else np.array(covl)
         kw = dict(pose=pose, cov=cov, rms=rms, frac=frac, n_in=m, it=it, info=info)
         if not converged:
             return reject("not_converged", f"not converged in {c.max_iterations} iterations",
@@ -397,6 +442,6 @@ class LidarLocalizer:
         if jump_xy > c.max_jump_xy or jump_th > c.max_jump_theta:
             return reject("jump", f"moved {jump_xy:.3f} m / {math.degrees(jump_th):.1f} deg "
                           "from the prior (max_jump)", **kw)
-        if not np.all(np.isfinite(cov)):
+        if not cov_ok:
             return reject("non_finite_covariance", "non-finite covariance", **kw)
         return ScanFit(True, pose, cov, rms, frac, n, n_invalid, m, it, info, "")
