@@ -403,8 +403,8 @@ class Ekf:
         if self.t_ns is None:
             return None
         if t_ns >= self.t_ns:
-            e = self.estimate(t_ns)
-            return e.pose, e.covariance[0:3, 0:3]
+            pose, _, cov = self.output(t_ns)
+            return pose, cov
         snap = self._snapshot_before(t_ns)
         if snap is None:
             return None
@@ -592,7 +592,7 @@ class Ekf:
             IKH = _I.copy()  # I - K H
             IKH[:, 5] -= K
             IKH[:, 6] -= K
-            Pn = IKH @ P @ IKH.T + float(m.R[0, 0]) * np.outer(K, K)  # Joseph form, see below
+            Pn = IKH.dot(P).dot(IKH.T) + float(m.R[0, 0]) * np.outer(K, K)  # Joseph, see below
             self.P = _symmetrised(Pn)
             return UpdateResult("accepted", d2, m.gate)
         full = len(m.rows) == 3
@@ -614,12 +614,13 @@ class Ekf:
             hz = np.array([vxb, vyb, float(x[5])])
             H = Hf if full else Hf[rows]
             nu = m.z - (hz if full else hz[rows])
-        PHt = P @ H.T
-        S = H @ PHt + m.R
+        # (ndarray.dot throughout: the BLAS calls of @, without its dispatch overhead)
+        PHt = P.dot(H.T)
+        S = H.dot(PHt) + m.R
         Sinv = _inv_spd(S)
         if Sinv is None:
             return UpdateResult("invalid")
-        d2 = float(nu @ Sinv @ nu)
+        d2 = float(nu.dot(Sinv).dot(nu))
         if not math.isfinite(d2):
             return UpdateResult("invalid")
         if m.kind == "pose" and d2 > m.gate:
@@ -633,13 +634,13 @@ class Ekf:
             return UpdateResult("gated", d2, m.gate)
         if m.kind == "pose":
             self._gated_run = 0
-        K = PHt @ Sinv  # K = P H^T S^-1
-        self.x = x + K @ nu
+        K = PHt.dot(Sinv)  # K = P H^T S^-1
+        self.x = x + K.dot(nu)
         # Joseph form P = (I - K H) P (I - K H)^T + K R K^T: symmetric and positive
         # semi-definite by construction, even with rounding errors or a suboptimal gain,
         # where the short form (I - K H) P slowly loses both (Bucy & Joseph 1968).
-        IKH = _I - K @ H
-        Pn = IKH @ P @ IKH.T + K @ m.R @ K.T
+        IKH = _I - K.dot(H)
+        Pn = IKH.dot(P).dot(IKH.T) + K.dot(m.R).dot(K.T)
         self.P = _symmetrised(Pn)
         return UpdateResult("accepted", d2, m.gate)
 

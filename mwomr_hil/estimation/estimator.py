@@ -542,7 +542,7 @@ class EkfEstimator:
             return False
         self._scan_last_t = t_ns
         self._flush()
-        nonfinite = int((~np.isfinite(r)).sum())
+        nonfinite = r.shape[0] - int(np.count_nonzero(np.isfinite(r)))
         if nonfinite:
             self.counters[f"{src}.beams_nonfinite"] += nonfinite
         prior = self.ekf.pose_at(t_ns)
