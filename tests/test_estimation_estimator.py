@@ -254,17 +254,18 @@ def test_wheel_consistency_gate_drops_a_stuck_wheel() -> None:
     (a) wheel 1 stuck while the others turn at 8 counts / 10 ms (3.81 rad/s): r = -3.81
     rad/s, suspect; its yaw rate (R/4)(w1 - w2 - w3 + w4)/(L+W) = 0.0075 (-3.81) / 0.19
     = -0.150 rad/s against the gyro's 0 with sigma sqrt(3.1e-4 + 1e-6 + 2.5e-5) = 0.018 rad/s:
-    8 sigma, dropped; the gyro fused alone.
+    8 sigma, faulty; with isolation off (``odom.isolate_stuck_wheel: false``) dropped, the
+    gyro fused alone (isolation: test_stuck_wheel_isolated_hand_computed).
     (b) wheels that fight, counts (10, 10, 6, 6): r = 8 counts = 3.81 rad/s, suspect, but
     the yaw rate (10 - 10 - 6 + 6) = 0 agrees with the gyro: fused.
     (c) a suspect sample without a gyro sample of its period: the wheel residual decides."""
     c4 = round(4.0 * 0.01 / (2 * math.pi / 1320))  # 8.4 -> 8 counts per 10 ms
-    est, _ = fresh()
+    est, _ = fresh(odom={"isolate_stuck_wheel": False})
     est.on_encoders(10_000_000, [0, 0, 0, 0])
     assert est.on_encoders(20_000_000, [0, c4, c4, c4])  # held for the gyro of its period
     assert est.counters["encoders.suspect"] == 1
     assert est.on_imu(20_000_000, 0.0)
-    assert est.counters["encoders.inconsistent"] == 1
+    assert est.counters["encoders.inconsistent"] == 1 and est.counters["encoders.isolated"] == 0
     assert est.ekf.counters["gyro.accepted"] == 1 and est.ekf.counters["odom.accepted"] == 0
 
     est, _ = fresh()
@@ -288,25 +289,132 @@ def test_wheel_consistency_gate_drops_a_stuck_wheel() -> None:
     assert off.ekf.counters["odom.accepted"] == 1 and off.counters["encoders.suspect"] == 0
 
 
+# ------------------------------------------------------------------- stuck-wheel isolation
+#: wheel speeds of 8 counts per 10 ms at 1320 CPR [rad/s] (the hand calculations' a)
+A8 = 8 * 2 * math.pi / 1320 / 0.01
+
+
+def _ik_rows(robot: object) -> np.ndarray:
+    """Inverse kinematics in the body frame, w = B v_b: spec Eq. (6) at theta = 0
+    (phi = pi/4, sin = cos = 1/sqrt 2) with omega = (4/R) h+ Pdot (Eq. 16)."""
+    lw = robot.L + robot.W  # type: ignore[attr-defined]
+    return np.array([[-1, 1, lw], [1, 1, -lw], [-1, 1, -lw], [1, 1, lw]]) / robot.R  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("k", [0, 1, 2, 3])
+def test_three_wheel_odometry_is_the_3x3_solve(k: int) -> None:
+    """three_wheel_odometry without wheel k equals solving the other three rows of the
+    inverse kinematics, v = B_3^-1 m_3, with covariance B_3^-1 diag(var_3) B_3^-T (numpy
+    solve, independent of the closed form), for arbitrary speeds; and it recovers the body
+    velocity of a consistent sample whatever wheel k reads."""
+    from mwomr_hil.estimation.estimator import three_wheel_odometry
+    from mwomr_hil.model.params import PAPER
+    rng = np.random.default_rng(k)
+    B = _ik_rows(PAPER)
+    keep = [j for j in range(4) if j != k]
+    for _ in range(20):
+        w = rng.normal(0.0, 5.0, 4)
+        var = rng.uniform(0.01, 0.1, 4)
+        z, R = three_wheel_odometry(w.tolist(), var.tolist(), k)
+        Bi = np.linalg.inv(B[keep])
+        np.testing.assert_allclose(z, Bi @ w[keep], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(R, Bi @ np.diag(var[keep]) @ Bi.T, rtol=1e-12, atol=1e-18)
+        v = rng.normal(0.0, 0.2, 3)  # a consistent sample: B v, wheel k reading garbage
+        m = B @ v
+        m[k] = 99.0
+        np.testing.assert_allclose(three_wheel_odometry(m.tolist(), var.tolist(), k)[0], v,
+                                   rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("k", [0, 1, 2, 3])
+def test_stuck_wheel_isolated_hand_computed(k: int) -> None:
+    """Driving straight forward, every wheel at a = 8 counts / 10 ms = 3.808 rad/s, gyro 0;
+    wheel k+1's encoder stuck (reads 0). With n = [1, 1, -1, -1] and t = [1, -1, -1, 1]
+    (isolate_stuck_wheel's docstring; Eq. 1 and its null space, spec Eq. 6), the fault is
+    f = -a on wheel k+1, so r = n_k f = -n_k a (-3.81, -3.81, +3.81, +3.81 rad/s for wheels
+    1..4) and the odometry yaw rate c t_k f = -t_k c a, c = 0.0075 / 0.19 = 0.0395:
+    (-, +, +, -) 0.150 rad/s: signs (r, d) = (-,-), (-,+), (+,+), (+,-), as derived.
+    The pair: d = +c r for wheels 1, 3 and -c r for 2, 4; the other pair's three-wheel yaw
+    rate is 2 c a = 0.301 rad/s off the gyro, against 6 sigma = 6 x 0.025 = 0.149 rad/s
+    (three-wheel variance 4 c^2 (0.0403 + 0.0537) = 5.9e-4, plus the gyro's 1e-6 and the
+    bias' 2.5e-5): it does not fit; the named pair's yaw rate is exactly 0 (fits). Of the
+    pair only wheel k+1 reads 0: isolated. Its speed from the others, w_k' = 0 - r / n_k = a,
+    so the fused odometry is Eq. (1) of (a, a, a, a): [0, R a, 0] = [0, 0.1142 m/s, 0], with
+    the x variance (2 R/4)^2 (two wheels' 0.0537 each) = 2.42e-5 (for wheel 1; every k
+    has two of its three wheels on each body row)."""
+    from mwomr_hil.estimation.estimator import isolate_stuck_wheel
+    c4 = 8
+    counts = [c4] * 4
+    counts[k] = 0
+    est, _ = fresh()
+    est.on_encoders(10_000_000, [0, 0, 0, 0])
+    est.on_encoders(20_000_000, counts)
+    sus = est._suspects[15_000_000]
+    r = sus[2][0] + sus[2][1] - sus[2][2] - sus[2][3]
+    n, t = (1, 1, -1, -1), (1, -1, -1, 1)
+    assert r == pytest.approx(-n[k] * A8, rel=1e-12)
+    assert sus[0] == pytest.approx(-t[k] * 0.0075 / 0.19 * A8, rel=1e-12)
+    est.on_imu(20_000_000, 0.0)
+    assert est.counters["encoders.inconsistent"] == 1
+    assert est.counters[f"encoders.isolated.wheel{k + 1}"] == 1
+    assert est.counters["encoders.isolated"] == 1
+    assert est.ekf.counters["odom.accepted"] == 1 and est.ekf.counters["gyro.accepted"] == 1
+    iso = isolate_stuck_wheel(sus[2], sus[3], 0.0, 1e-6 + 2.5e-5, 6.0)
+    assert iso is not None and iso[0] == k
+    np.testing.assert_allclose(iso[1], [0.0, 0.03 * A8, 0.0], atol=1e-15)
+    assert iso[1][1] == pytest.approx(0.1142, abs=1e-4)
+    assert iso[2][0][0] == pytest.approx(2.42e-5, rel=0.01)
+
+
+def test_stuck_wheel_not_isolated_without_clear_evidence() -> None:
+    """Each case is faulty (both residuals beyond 6 sigma) but does not name one stuck wheel,
+    so it is dropped as before (inconsistent, not isolated); a = 3.81 rad/s, c = 0.0395.
+    (a) the named pair has two zero readings: true speeds (2a, a, 0, 3a) (n . w = 0), wheel 1
+    stuck, read (0, a, 0, 3a): r = -2a, odometry yaw rate c (0 - a - 0 + 3a) = 2ca against
+    the gyro's 4ca: d = -2ca = +c r, pair {1, 3}, both of which read 0: either could be it.
+    (b) faults on two wheels, read (0, 3a, a, a) at true (a, a, a, a): r = a, d = -3ca;
+    pair {1, 3} leaves d - c r = -4ca, pair {2, 4} d + c r = -2ca, both far beyond the
+    0.15 rad/s gate: neither fits. (c) one wheel reading too much, (2a, a, a, a): pair {1, 3}
+    fits (d = c a = c r), but no wheel of it reads 0: not a stuck encoder."""
+    c = 0.0075 / 0.19
+    cases = [([0, 8, 0, 24], 4 * c * A8), ([0, 24, 8, 8], 0.0), ([16, 8, 8, 8], 0.0)]
+    for counts, gyro in cases:
+        est, _ = fresh()
+        est.on_encoders(10_000_000, [0, 0, 0, 0])
+        est.on_encoders(20_000_000, counts)
+        est.on_imu(20_000_000, gyro)
+        assert est.counters["encoders.inconsistent"] == 1, counts
+        assert est.counters["encoders.isolated"] == 0, counts
+        assert est.ekf.counters["odom.accepted"] == 0, counts
+
+
 def test_stuck_encoder_closed_loop_with_and_without_the_gate() -> None:
     """Wheel 1's encoder stuck for 1 s at 45 s of the lemniscate (wheel 1 turns at ~4 rad/s
     there; plant.faults encoder_stuck). Measured: without the gate the estimate runs away
     by 169 mm within the second (the lidar fixes are then gated against the over-confident
-    filter); with it 84 of the 100 samples' odometry is dropped and the error stays at
-    11 mm (gyro, lidar and the velocity states carry the filter). Bounds: 30 mm / 80 mm,
-    between the two with margin; 50 of 100 samples flagged."""
+    filter); with the gate dropping the faulty samples (isolation off) 86 of the 100 are
+    dropped and the error stays at 11 mm (gyro, lidar and the velocity states carry the
+    filter); isolating the stuck wheel (the default) fuses all 100 from wheels 2-4 and the
+    error stays at 1.3 mm, as without the fault. Bounds between the three with margin: 4 mm,
+    30 mm, 80 mm; 50 of 100 samples flagged, 90 isolated to wheel 1 (none to another)."""
     fault = ({"type": "encoder_stuck", "wheels": [1], "start_s": 45.0, "end_s": 46.0},)
     base = lemniscate_trial(46.5)
     res = {}
-    for gate in (6.0, 0.0):
+    for gate, iso in ((6.0, True), (6.0, False), (0.0, True)):
         tr = replace(base, plant=replace(base.plant, faults=fault),
-                     estimator={"type": "ekf", "odom": {"consistency_gate": gate}})
+                     estimator={"type": "ekf", "odom": {"consistency_gate": gate,
+                                                        "isolate_stuck_wheel": iso}})
         t, est, truth, fb = closed_loop(tr)
         d = est_error(est, truth)
-        res[gate] = (float(np.hypot(d[:, 0], d[:, 1])[t >= 44.0].max()),
-                     fb.estimator.health().get("encoders.inconsistent", 0))
-    assert res[6.0][0] < 0.03 and res[6.0][1] >= 50
-    assert res[0.0][0] > 0.08 and res[0.0][1] == 0
+        h = fb.estimator.health()
+        res[gate, iso] = (float(np.hypot(d[:, 0], d[:, 1])[t >= 44.0].max()),
+                          h.get("encoders.inconsistent", 0), h.get("encoders.isolated", 0),
+                          h.get("encoders.isolated.wheel1", 0))
+    assert res[6.0, True][0] < 0.004 and res[6.0, True][1] >= 50
+    assert res[6.0, True][3] >= 90 and res[6.0, True][2] == res[6.0, True][3]
+    assert 0.004 < res[6.0, False][0] < 0.03 and res[6.0, False][1] >= 50
+    assert res[6.0, False][2] == 0
+    assert res[0.0, True][0] > 0.08 and res[0.0, True][1] == 0
 
 
 @pytest.mark.parametrize("imu_hz", [200.0, 50.0])

@@ -59,7 +59,8 @@ from ..plant.sensors import (RoomMap, SensorConfigError, _as_mapping, _dataclass
 from .ekf import ODOM_ROWS, POSE_ROWS, Ekf, EkfConfig, Estimate, UpdateResult
 from .lidar_loc import LidarLocalizer, LocalizerConfig, ScanFit
 
-__all__ = ["OdomFusion", "GyroFusion", "LidarFusion", "EstimatorConfig", "EkfEstimator"]
+__all__ = ["OdomFusion", "GyroFusion", "LidarFusion", "EstimatorConfig", "EkfEstimator",
+           "isolate_stuck_wheel", "three_wheel_odometry", "WHEEL_NULL", "WHEEL_YAW"]
 
 
 def _check_fuse(fuse: tuple, allowed: Sequence[str], where: str) -> list[str]:
@@ -77,6 +78,101 @@ def _check_fuse(fuse: tuple, allowed: Sequence[str], where: str) -> list[str]:
 def _check_p(p: float, where: str) -> list[str]:
     return [] if 0.0 < p <= 1.0 else [f"{where}.gate_probability: must be in (0, 1] "
                                       "(1: no gate)"]
+
+
+#: the redundant wheel combination: ``n . w = 0`` for every body velocity (the null space of
+#: Eq. 1, spec Eq. 6), and the yaw-rate row of Eq. (1) without its factor (R/4)/(L+W)
+WHEEL_NULL = (1.0, 1.0, -1.0, -1.0)
+WHEEL_YAW = (1.0, -1.0, -1.0, 1.0)
+
+
+def three_wheel_odometry(w: Sequence[float], var: Sequence[float], k: int,
+                         robot: RobotParams = PAPER) -> tuple[list[float], list[list[float]]]:
+    """Body velocity ``[xdot_b, ydot_b, thetadot]`` (Eq. 1) from the wheels other than ``k``
+    (0-based) and its covariance, from wheel speeds ``w`` [rad/s] with variances ``var``.
+
+    Wheel k's speed is the one the other three imply through ``n . w = 0``
+    (:data:`WHEEL_NULL`): ``w_k' = w_k - (n . w) / n_k``, the others unchanged; so
+    ``z = J T w`` with ``J`` the matrix of Eq. (1) and ``T = I - e_k n^T / n_k``, whose column
+    k is zero (wheel k's reading drops out), and ``R = G diag(var) G^T`` with ``G = J T``, the
+    same per-wheel noise model as the four-wheel odometry. This is the 3x3 solve of the three
+    wheels' inverse kinematics (``w' `` is the one speed vector without a null-space part that
+    agrees with them; any three rows of the inverse kinematics are independent because every
+    ``n_j`` is nonzero)."""
+    r4 = robot.R / 4.0
+    t4 = r4 / robot.LW
+    J = ((-r4, r4, -r4, r4), (r4, r4, r4, r4),
+         (t4 * WHEEL_YAW[0], t4 * WHEEL_YAW[1], t4 * WHEEL_YAW[2], t4 * WHEEL_YAW[3]))
+    n, nk = WHEEL_NULL, WHEEL_NULL[k]
+    G = [[0.0 if j == k else row[j] - row[k] * n[j] / nk for j in range(4)] for row in J]
+    z = [sum(g[j] * w[j] for j in range(4)) for g in G]
+    R = [[sum(G[a][j] * G[b][j] * var[j] for j in range(4)) for b in range(3)] for a in range(3)]
+    return z, R
+
+
+def isolate_stuck_wheel(w: Sequence[float], var: Sequence[float], rate: float,
+                        var_rate: float, gate: float, robot: RobotParams = PAPER
+                        ) -> tuple[int, list[float], list[list[float]]] | None:
+    """Which wheel of a sample judged faulty (both residuals beyond the gate, see
+    OdomFusion.consistency_gate) is a stuck encoder, and the odometry of the other three:
+    ``(k, z, R)`` (k 0-based), or None when the evidence does not name one wheel.
+
+    ``w``/``var``: the four wheel speeds [rad/s] and their variances; ``rate``/``var_rate``:
+    the gyro's yaw rate minus the bias estimate and its variance; ``gate`` [sigma].
+
+    **What the two residuals can tell.** Let the measured speeds be ``m = w + f e_k``, a
+    fault f on wheel k alone (e_k the unit vector; true speeds w). With
+    ``n = [1, 1, -1, -1]`` (``n . w = 0`` for every body velocity: Eq. 1's null space, spec
+    Eq. 6) and ``t = [1, -1, -1, 1]`` (the yaw-rate row of Eq. 1, ``thetadot = c t . w``,
+    ``c = (R/4)/(L+W)``; the twin's ``(w1 + w4) - (w2 + w3)``, whose body follows Eq. 7),
+    the residuals are linear in f::
+
+        r = n . m            = n_k f      (the wheel residual)
+        d = c t . m - rate   = c t_k f    (odometry yaw rate - gyro)
+
+    so ``(sign r, sign d) = sign(f) (n_k, t_k)``: (+, +) for wheel 1, (+, -) wheel 2,
+    (-, -) wheel 3, (-, +) wheel 4 when f > 0, the opposite when f < 0. The patterns differ,
+    but the fault's sign is not known, and wheel 3's pattern is minus wheel 1's
+    (``n_3 = -n_1``, ``t_3 = -t_1``), wheel 4's minus wheel 2's: a fault +f on wheel 1 and -f
+    on wheel 3 give the same r and d. **The sign pattern names a diagonal pair, not a
+    wheel**: {1, 3} when ``d = +c r`` (r and d of one sign), {2, 4} when ``d = -c r``. No
+    test on r and d can do better: the two hypotheses differ by the speeds ``f (e_1 + e_3)``,
+    which lie in the range of the inverse kinematics (``n . (e_1 + e_3) = 0``): by Eq. 1 a
+    diagonal translation ``(R/4) (-2, 2, 0) f`` at zero yaw rate, which neither the null
+    space nor the gyro sees (likewise ``e_2 + e_4``: ``(R/4) (2, 2, 0) f``).
+
+    **The third piece of evidence.** A stuck encoder reads no counts: speed exactly 0. Of the
+    named pair, the wheel that reads 0 while its partner does not is taken as stuck (the
+    other hypothesis needs the partner's encoder to read wrong counts while the zero-reading
+    wheel happens to be at rest). The decision, which wants every piece clear, else None
+    (the sample is dropped as before):
+
+    1. for each wheel k, the three-wheel odometry without it (:func:`three_wheel_odometry`)
+       and its yaw rate against the gyro, ``d_k = d - c (t_k / n_k) r`` (the same for both
+       wheels of a pair: ``t_k / n_k`` is +1 for wheels 1 and 3, -1 for 2 and 4), within
+       ``gate`` sigmas (its variance from the three-wheel R plus ``var_rate``): the fault
+       fits that wheel within the noise;
+    2. the wheels that fit are of one pair (a fault on two wheels, or a residual pair too
+       small to tell, fits neither or both);
+    3. exactly one wheel of that pair reads 0, and it fits.
+    """
+    fits = []
+    for k in range(4):
+        z, R = three_wheel_odometry(w, var, k, robot)
+        dk = z[2] - rate
+        if dk * dk <= gate * gate * (R[2][2] + var_rate):
+            fits.append((k, z, R))
+    pairs = {k % 2 for k, _, _ in fits}  # 0-based: wheels 1, 3 -> 0; wheels 2, 4 -> 1
+    if len(pairs) != 1:
+        return None
+    p = pairs.pop()
+    zero = [k for k in (p, p + 2) if w[k] == 0.0]
+    if len(zero) != 1:
+        return None
+    for k, z, R in fits:
+        if k == zero[0]:
+            return k, z, R
+    return None
 
 
 @dataclass(frozen=True)
@@ -99,6 +195,11 @@ class OdomFusion:
     #: A stuck or slipping wheel moves both residuals, wheels that merely fight move only r.
     #: 0: off
     consistency_gate: float = 6.0
+    #: a sample the gate judges faulty is fused from the other three wheels instead of being
+    #: dropped when the evidence names one stuck wheel (:func:`isolate_stuck_wheel`: the
+    #: residuals name a diagonal pair, the wheel of it that reads no counts is the stuck one;
+    #: counted ``encoders.isolated.wheelK``); false: always drop
+    isolate_stuck_wheel: bool = True
     #: "midpoint" (stamp the interval-mean velocity at the interval's middle) or "end"
     stamp: str = "midpoint"
 
@@ -381,17 +482,22 @@ class EkfEstimator:
             if suspect:
                 self.counters["encoders.suspect"] += 1
         z, R = self._odom_from_speeds(speed, var)
-        if suspect:  # its yaw rate and variance, for the gyro check (_odom_rejected)
+        if suspect:  # its yaw rate, variance and speeds, for the gyro check (_odom_decision)
             if len(self._suspects) >= 8:
                 del self._suspects[min(self._suspects)]
-            self._suspects[stamp] = (z[2], R[2][2])
+            self._suspects[stamp] = (z[2], R[2][2], speed, var)
         # built here from validated, finite speeds: R = J diag(var > 0) J^T is positive
         # definite (J has rank 3), so the filter's own input checks can be skipped
-        rows = self._odom_rows
-        if len(rows) != 3:
-            z = [z[i] for i in rows]
-            R = [[R[i][j] for j in rows] for i in rows]
+        z, R = self._fused_rows(z, R)
         return self._ready("odom", stamp, z, R)
+
+    def _fused_rows(self, z: list[float], R: list[list[float]]
+                    ) -> tuple[list[float], list[list[float]]]:
+        """The rows of ``odom.fuse`` of a full body-velocity measurement."""
+        rows = self._odom_rows
+        if len(rows) == 3:
+            return z, R
+        return [z[i] for i in rows], [[R[i][j] for j in rows] for i in rows]
 
     # ---------------------------------------------------------------- odometry + gyro
     def _ready(self, kind: str, stamp: int, z: Any, R: Any) -> bool:
@@ -405,9 +511,10 @@ class EkfEstimator:
             self._pending = None
             if p[0] != kind and p[1] == stamp:
                 odom, gyro = ((z, R), (p[2], p[3])) if kind == "odom" else ((p[2], p[3]), (z, R))
-                if self._odom_rejected(stamp, gyro):
+                fused = self._odom_decision(stamp, odom, gyro)
+                if fused is None:
                     return self._submit_one(("gyro", stamp, gyro[0], gyro[1]))
-                return self._submit_odom_gyro(stamp, odom, gyro)
+                return self._submit_odom_gyro(stamp, fused, gyro)
             self._submit_one(p)
         other = self.cfg.gyro if kind == "odom" else self.cfg.odom
         if other.enabled:
@@ -423,31 +530,49 @@ class EkfEstimator:
             self._pending = None
             self._submit_one(p)
 
-    def _odom_rejected(self, stamp: int, gyro: tuple[float, float] | None) -> bool:
-        """The wheel-consistency decision for the odometry of ``stamp`` (see
-        OdomFusion.consistency_gate): True = drop it. Only a suspect sample can be dropped;
-        with the gyro of its period (or the latest gyro sample within one IMU period), only
-        if its yaw rate disagrees with the gyro's too."""
+    def _odom_decision(self, stamp: int, odom: tuple[list, list],
+                       gyro: tuple[float, float] | None) -> tuple[list, list] | None:
+        """The wheel-consistency decision for the odometry ``odom`` = (z, R) of ``stamp``
+        (see OdomFusion.consistency_gate): the odometry to fuse -- ``odom`` itself, or the
+        three-wheel one of an isolated stuck wheel -- or None: drop it. Only a suspect sample
+        is judged; with the gyro of its period (or the latest gyro sample within one IMU
+        period) it is faulty only if its yaw rate disagrees with the gyro's too, and then
+        :func:`isolate_stuck_wheel` may name the wheel; without a gyro sample the wheel
+        residual alone decides (dropped: no second residual, no wheel named)."""
         sus = self._suspects.pop(stamp, None)
         if sus is None:
-            return False
+            return odom
         lg = self._last_gyro
         if gyro is None and lg is not None and abs(lg[0] - stamp) <= self._gyro_tol_ns:
             gyro = (lg[1], lg[2])  # no gyro sample of this stamp: the nearest one, one period
+        cfg = self.cfg.odom
         if gyro is not None:
-            g = self.cfg.odom.consistency_gate
-            d = sus[0] - (gyro[0] - float(self.ekf.x[6]))  # odometry yaw rate - (gyro - b_g)
-            if d * d <= g * g * (sus[1] + gyro[1] + float(self.ekf.P[6, 6])):
+            g = cfg.consistency_gate
+            rate = gyro[0] - float(self.ekf.x[6])  # the gyro minus the bias estimate
+            var_rate = gyro[1] + float(self.ekf.P[6, 6])
+            d = sus[0] - rate  # odometry yaw rate - (gyro - b_g)
+            if d * d <= g * g * (sus[1] + var_rate):
                 self.counters["encoders.suspect_explained"] += 1  # the gyro agrees: fuse
-                return False
+                return odom
+            self.counters["encoders.inconsistent"] += 1
+            if cfg.isolate_stuck_wheel:
+                iso = isolate_stuck_wheel(sus[2], sus[3], rate, var_rate, g, self.robot)
+                if iso is not None:
+                    k, z, R = iso
+                    self.counters["encoders.isolated"] += 1
+                    self.counters[f"encoders.isolated.wheel{k + 1}"] += 1
+                    return self._fused_rows(z, R)
+            return None
         self.counters["encoders.inconsistent"] += 1
-        return True
+        return None
 
     def _submit_one(self, p: tuple[str, int, Any, Any]) -> bool:
         kind, stamp, z, R = p
         if kind == "odom":
-            if self._odom_rejected(stamp, None):  # no gyro of its period: the residual decides
+            fused = self._odom_decision(stamp, (z, R), None)  # no gyro sample of its period
+            if fused is None:
                 return False
+            z, R = fused
             return self.ekf._submit("odom", stamp, np.array(z), np.array(R), self._odom_rows,
                                     self.cfg.odom.gate_probability, "odom").accepted
         return self.ekf._submit("gyro", stamp, np.array([z]), self._gyro_R, (0,),
