@@ -30,7 +30,8 @@ which components it fuses, gives its noise, and has its own Mahalanobis gate. YA
       reset_after_gated: 10
       odom:  {enabled: true, fuse: [vx_b, vy_b, omega], speed_sigma: 0.05,
               speed_sigma_rel: 0.02, counts_per_rev: 1320, gate_probability: 0.99999,
-              consistency_gate: 6.0}   # wheel residual + gyro check (OdomFusion)
+              consistency_gate: 6.0,   # wheel residual + gyro check (OdomFusion)
+              isolate_stuck_wheel: true}
       gyro:  {enabled: true, sigma: 0.001, gate_probability: 0.99999,
               delay_s: null}      # null: half the IMU sample period (plant.sensors.imu)
       lidar: {enabled: true, fuse: [x, y, theta], sigma: [], gate_probability: 0.9999,
@@ -189,11 +190,12 @@ class OdomFusion:
     #: sample with ``|r| > consistency_gate * sigma_r`` (sigma_r from the same per-wheel
     #: variances as R) is *suspect*: a wheel slips or an encoder failed, or (in the twin,
     #: whose wheels are independent states) the wheels fight without any sensor fault. The
-    #: gyro decides: the suspect odometry is dropped (the gyro fused alone) only when its yaw
-    #: rate also disagrees with the gyro's (minus the bias estimate) by more than the same
-    #: number of sigmas; without a gyro sample of its period, on the wheel residual alone.
-    #: A stuck or slipping wheel moves both residuals, wheels that merely fight move only r.
-    #: 0: off
+    #: gyro decides: the suspect odometry is faulty (``encoders.inconsistent``) only when its
+    #: yaw rate also disagrees with the gyro's (minus the bias estimate) by more than the same
+    #: number of sigmas; without a gyro sample of its period, on the wheel residual alone. A
+    #: faulty sample is fused from three wheels if one stuck wheel is named
+    #: (``isolate_stuck_wheel``), else dropped (the gyro fused alone). A stuck or slipping
+    #: wheel moves both residuals, wheels that merely fight move only r. 0: off
     consistency_gate: float = 6.0
     #: a sample the gate judges faulty is fused from the other three wheels instead of being
     #: dropped when the evidence names one stuck wheel (:func:`isolate_stuck_wheel`: the
