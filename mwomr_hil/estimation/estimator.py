@@ -373,6 +373,8 @@ class EkfEstimator:
         self._beams = self.cfg.lidar.beams
         self._odom_rows = tuple(ODOM_ROWS.index(f) for f in self.cfg.odom.fuse)
         self._gyro_R = np.array([[self.cfg.gyro.sigma ** 2]])
+        self._gyro_var = self.cfg.gyro.sigma ** 2
+        self._r4, self._lw = robot.R / 4.0, robot.LW  # Eq. (1)'s R/4 and L + W
         d = self.cfg.gyro.delay_s
         self.gyro_delay_ns = int(round((0.5 / imu_rate_hz if d is None else d) * 1e9))
         #: a measurement waiting for its partner of the same stamp (odometry <-> gyro)
@@ -475,7 +477,9 @@ class EkfEstimator:
         if max(map(abs, speed)) > cfg.max_wheel_speed:
             return self._bad(src, "implausible_speed")
         ss, sr = cfg.speed_sigma, cfg.speed_sigma_rel
-        var = [quant_var + (ss + sr * abs(v)) ** 2 for v in speed]
+        w1, w2, w3, w4 = speed
+        var = [quant_var + (ss + sr * abs(w1)) ** 2, quant_var + (ss + sr * abs(w2)) ** 2,
+               quant_var + (ss + sr * abs(w3)) ** 2, quant_var + (ss + sr * abs(w4)) ** 2]
         g = cfg.consistency_gate
         suspect = False
         if g > 0.0:  # the redundant wheel equation (see OdomFusion.consistency_gate)
@@ -597,8 +601,7 @@ class EkfEstimator:
                           ) -> tuple[list[float], list[list[float]]]:
         """Eq. (1), ``[xdot_b, ydot_b, thetadot] = (R/4) [[-1, 1, -1, 1], [1, 1, 1, 1],
         [1, -1, -1, 1]/(L+W)] w``, and its covariance ``J diag(var) J^T``, in floats."""
-        r4 = self.robot.R / 4.0
-        lw = self.robot.LW
+        r4, lw = self._r4, self._lw
         w1, w2, w3, w4 = w
         z = [r4 * (-w1 + w2 - w3 + w4), r4 * (w1 + w2 + w3 + w4),
              r4 * (w1 - w2 - w3 + w4) / lw]
@@ -640,7 +643,7 @@ class EkfEstimator:
         # the rate at the middle of the sample period; the first sample after the filter's
         # start, at its start (the twin's first gyro sample is the instantaneous rate)
         stamp = max(t_ns - self.gyro_delay_ns, self._t0)
-        return self._ready("gyro", stamp, g, self.cfg.gyro.sigma ** 2)
+        return self._ready("gyro", stamp, g, self._gyro_var)
 
     # ---------------------------------------------------------------- lidar
     def on_scan(self, t_ns: int, scan: Any) -> bool:
