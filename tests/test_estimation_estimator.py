@@ -21,9 +21,11 @@ from pathlib import Path
 from mwomr_hil.control import make_controller
 from mwomr_hil.experiment.config import load_experiment
 from mwomr_hil.experiment.runner import run_trial_inprocess
-from mwomr_hil.estimation.estimator import EkfEstimator, EstimatorConfig
+from mwomr_hil.estimation.estimator import (EkfEstimator, EstimatorConfig, isolate_stuck_wheel,
+                                            three_wheel_odometry)
 from mwomr_hil.nodes.placeholder import EstimatorFeedback
 from mwomr_hil.experiment.spec import ControllerSpec, PlantSpec, TrialSpec
+from mwomr_hil.model.params import PAPER, RobotParams
 from mwomr_hil.plant.sensors import SensorConfigError, SensorSuite
 from mwomr_hil.experiment.runner import build_twin
 from mwomr_hil.trajectory import make_trajectory
@@ -294,11 +296,11 @@ def test_wheel_consistency_gate_drops_a_stuck_wheel() -> None:
 A8 = 8 * 2 * math.pi / 1320 / 0.01
 
 
-def _ik_rows(robot: object) -> np.ndarray:
+def _ik_rows(robot: RobotParams) -> np.ndarray:
     """Inverse kinematics in the body frame, w = B v_b: spec Eq. (6) at theta = 0
     (phi = pi/4, sin = cos = 1/sqrt 2) with omega = (4/R) h+ Pdot (Eq. 16)."""
-    lw = robot.L + robot.W  # type: ignore[attr-defined]
-    return np.array([[-1, 1, lw], [1, 1, -lw], [-1, 1, -lw], [1, 1, lw]]) / robot.R  # type: ignore[attr-defined]
+    lw = robot.L + robot.W
+    return np.array([[-1, 1, lw], [1, 1, -lw], [-1, 1, -lw], [1, 1, lw]]) / robot.R
 
 
 @pytest.mark.parametrize("k", [0, 1, 2, 3])
@@ -307,8 +309,6 @@ def test_three_wheel_odometry_is_the_3x3_solve(k: int) -> None:
     inverse kinematics, v = B_3^-1 m_3, with covariance B_3^-1 diag(var_3) B_3^-T (numpy
     solve, independent of the closed form), for arbitrary speeds; and it recovers the body
     velocity of a consistent sample whatever wheel k reads."""
-    from mwomr_hil.estimation.estimator import three_wheel_odometry
-    from mwomr_hil.model.params import PAPER
     rng = np.random.default_rng(k)
     B = _ik_rows(PAPER)
     keep = [j for j in range(4) if j != k]
@@ -342,7 +342,6 @@ def test_stuck_wheel_isolated_hand_computed(k: int) -> None:
     so the fused odometry is Eq. (1) of (a, a, a, a): [0, R a, 0] = [0, 0.1142 m/s, 0], with
     the x variance (2 R/4)^2 (two wheels' 0.0537 each) = 2.42e-5 (for wheel 1; every k
     has two of its three wheels on each body row)."""
-    from mwomr_hil.estimation.estimator import isolate_stuck_wheel
     c4 = 8
     counts = [c4] * 4
     counts[k] = 0
