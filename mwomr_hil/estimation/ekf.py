@@ -184,6 +184,16 @@ def _positive_definite(A: list[list[float]]) -> bool:
         return False
 
 
+def _symmetrised(A: np.ndarray) -> np.ndarray:
+    """``(A + A^T) / 2`` as a new array, the same floats as ``(A + A.T) * 0.5`` (IEEE addition
+    commutes) at two thirds of its cost: the transpose is copied to contiguous memory first,
+    so the addition runs over two contiguous operands."""
+    out = A.T.copy()
+    out += A
+    out *= 0.5
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -247,7 +257,7 @@ class UpdateResult:
 class _Meas:
     t_ns: int
     kind: str  # "odom", "gyro", "pose"
-    z: np.ndarray
+    z: np.ndarray | list[float]  # odom_gyro: a list (its update works in floats)
     R: np.ndarray
     rows: tuple[int, ...]  # selected rows of the full measurement
     gate: float  # threshold on d^2 (odom_gyro: of the odometry block)
@@ -289,8 +299,13 @@ class Ekf:
         self._last_stamp: dict[str, int] = {}
         self._gated_run = 0
         self._seq = 0
-        self._fq_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._fq_cache: dict[int, tuple[np.ndarray, ...]] = {}
         self._rows_cache: dict[tuple, tuple[int, ...]] = {}
+        self._history_ns = int(self.cfg.history_s * 1e9)
+        #: H of the full odom_gyro update, rows 2-3 constant, rows 0-1 set per update (a
+        #: buffer: filling six numbers costs a fifth of building the array; nothing keeps it)
+        self._H4 = np.zeros((4, NX))
+        self._H4[2, 5] = self._H4[3, 5] = self._H4[3, 6] = 1.0
 
     # ---------------------------------------------------------------- lifecycle
     @property
@@ -318,9 +333,10 @@ class Ekf:
         self._gated_run = 0
 
     # ---------------------------------------------------------------- prediction
-    def _FQ(self, dt_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """F, F^T and the discrete process noise Q over dt (cached per dt: the sample periods
-        recur)."""
+    def _FQ(self, dt_ns: int) -> tuple[np.ndarray, ...]:
+        """F, F^T and the discrete process noise Q over dt, and their pose blocks ``F[0:3]``,
+        ``F^T[:, 0:3]``, ``Q[0:3, 0:3]`` (contiguous copies; :meth:`output`), cached per dt:
+        the sample periods recur."""
         fq = self._fq_cache.get(dt_ns)
         if fq is not None:
             return fq
@@ -338,22 +354,20 @@ class Ekf:
         F[0, 3] = F[1, 4] = F[2, 5] = dt
         if len(self._fq_cache) > 256:
             self._fq_cache.clear()
-        fq = (F, np.ascontiguousarray(F.T), Q)
+        Ft = np.ascontiguousarray(F.T)
+        fq = (F, Ft, Q, F[0:3].copy(), Ft[:, 0:3].copy(), Q[0:3, 0:3].copy())
         self._fq_cache[dt_ns] = fq
         return fq
 
     def _propagate(self, x: np.ndarray, P: np.ndarray, dt_ns: int
                    ) -> tuple[np.ndarray, np.ndarray]:
-        """``x' = F x``, ``P' = F P F^T + Q``, F = [[I3, dt I3, 0], [0, I3, 0], [0, 0, 1]]."""
-        F, Ft, Q = self._FQ(dt_ns)
-        return F @ x, F @ P @ Ft + Q
-
-    def _predict(self, t_ns: int) -> None:
-        assert self.t_ns is not None
-        if t_ns <= self.t_ns:
-            return
-        self.x, self.P = self._propagate(self.x, self.P, t_ns - self.t_ns)
-        self.t_ns = int(t_ns)
+        """``x' = F x``, ``P' = F P F^T + Q``, F = [[I3, dt I3, 0], [0, I3, 0], [0, 0, 1]].
+        (``ndarray.dot``, not ``@``: the same BLAS calls, the same floats, a microsecond less
+        of dispatch.)"""
+        F, Ft, Q = self._FQ(dt_ns)[0:3]
+        Pn = F.dot(P).dot(Ft)
+        Pn += Q
+        return F.dot(x), Pn
 
     def estimate(self, t_ns: int | None = None) -> Estimate:
         """The estimate at ``t_ns`` (predicted forward without changing the filter; a time
@@ -367,14 +381,30 @@ class Ekf:
             t = int(t_ns)
         return Estimate(t, x[0:3].copy(), x[3:6].copy(), P[0:6, 0:6].copy(), float(x[6]))
 
+    def output(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What a controller step needs of :meth:`estimate` (``t_ns`` not before the filter's
+        time): pose, global velocity and the pose's 3x3 covariance, the same floats as
+        ``estimate(t_ns)``'s ``pose``, ``velocity`` and ``covariance[0:3, 0:3]``, with the
+        covariance propagated by the pose block of F alone (``F[0:3] P F[0:3]^T + Q[0:3, 0:3]``:
+        every element is the same BLAS dot product as in the full ``F P F^T``)."""
+        x, P, t = self.x, self.P, self.t_ns
+        if t is None or t_ns <= t:
+            e = self.estimate(t_ns)
+            return e.pose, e.velocity, e.covariance[0:3, 0:3].copy()
+        F, _, _, F3, Ft3, Q3 = self._FQ(t_ns - t)
+        xn = F.dot(x)  # a new array: the views do not alias the filter's state
+        C = F3.dot(P).dot(Ft3)
+        C += Q3
+        return xn[0:3], xn[3:6], C
+
     def pose_at(self, t_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
         """Pose [m, m, rad] and its 3x3 covariance at ``t_ns``, from the history for a past
         stamp (the prior of a late lidar scan); None if older than the history."""
         if self.t_ns is None:
             return None
         if t_ns >= self.t_ns:
-            e = self.estimate(t_ns)
-            return e.pose, e.covariance[0:3, 0:3]
+            pose, _, cov = self.output(t_ns)
+            return pose, cov
         snap = self._snapshot_before(t_ns)
         if snap is None:
             return None
@@ -422,7 +452,7 @@ class Ekf:
         Rf = np.zeros((n + 1, n + 1))
         Rf[:n, :n] = Rs
         Rf[n, n] = v
-        return self._submit("odom_gyro", t, np.array(zs + [g]), Rf, rows, gate_probability,
+        return self._submit("odom_gyro", t, zs + [g], Rf, rows, gate_probability,
                             "odom", gyro_gate_probability, "gyro")
 
     def update_pose(self, t_ns: int, pose: Sequence[float], cov: Any,
@@ -491,14 +521,14 @@ class Ekf:
             return self._invalid(source, "covariance_not_positive_definite")
         return t_ns, zs, Rs, rows
 
-    def _submit(self, kind: str, t_ns: int, z: np.ndarray, R: np.ndarray,
+    def _submit(self, kind: str, t_ns: int, z: np.ndarray | list[float], R: np.ndarray,
                 rows: tuple[int, ...], p_gate: float, source: str,
                 p_gate2: float = 1.0, source2: str = "") -> UpdateResult:
         """A validated measurement (finite, right shapes, R symmetric positive definite):
         stamp checks, then apply now, replay, or drop as late. The front end
         (:class:`~mwomr_hil.estimation.estimator.EkfEstimator`) calls this directly with
         measurements it built itself. ``odom_gyro``: ``source2``/``p_gate2`` are the gyro
-        row's (the last row of z and R)."""
+        row's (the last row of z and R), and z is a list of floats."""
         if self.t_ns is None:
             return self._invalid(source, "not_initialised")
         srcs = (source, source2) if source2 else (source,)
@@ -542,7 +572,11 @@ class Ekf:
 
     def _apply(self, m: _Meas) -> UpdateResult:
         """Predict to m's stamp and apply it (gated)."""
-        self._predict(m.t_ns)
+        t = self.t_ns
+        assert t is not None
+        if m.t_ns > t:  # predict to its stamp
+            self.x, self.P = self._propagate(self.x, self.P, m.t_ns - t)
+            self.t_ns = int(m.t_ns)
         x, P = self.x, self.P
         if m.kind == "odom_gyro":
             return self._apply_odom_gyro(m, x, P)
@@ -558,10 +592,8 @@ class Ekf:
             IKH = _I.copy()  # I - K H
             IKH[:, 5] -= K
             IKH[:, 6] -= K
-            Pn = IKH @ P @ IKH.T + float(m.R[0, 0]) * np.outer(K, K)  # Joseph form, see below
-            Pn += Pn.T
-            Pn *= 0.5
-            self.P = Pn
+            Pn = IKH.dot(P).dot(IKH.T) + float(m.R[0, 0]) * np.outer(K, K)  # Joseph, see below
+            self.P = _symmetrised(Pn)
             return UpdateResult("accepted", d2, m.gate)
         full = len(m.rows) == 3
         rows = list(m.rows)
@@ -582,12 +614,13 @@ class Ekf:
             hz = np.array([vxb, vyb, float(x[5])])
             H = Hf if full else Hf[rows]
             nu = m.z - (hz if full else hz[rows])
-        PHt = P @ H.T
-        S = H @ PHt + m.R
+        # (ndarray.dot throughout: the BLAS calls of @, without its dispatch overhead)
+        PHt = P.dot(H.T)
+        S = H.dot(PHt) + m.R
         Sinv = _inv_spd(S)
         if Sinv is None:
             return UpdateResult("invalid")
-        d2 = float(nu @ Sinv @ nu)
+        d2 = float(nu.dot(Sinv).dot(nu))
         if not math.isfinite(d2):
             return UpdateResult("invalid")
         if m.kind == "pose" and d2 > m.gate:
@@ -601,16 +634,14 @@ class Ekf:
             return UpdateResult("gated", d2, m.gate)
         if m.kind == "pose":
             self._gated_run = 0
-        K = PHt @ Sinv  # K = P H^T S^-1
-        self.x = x + K @ nu
+        K = PHt.dot(Sinv)  # K = P H^T S^-1
+        self.x = x + K.dot(nu)
         # Joseph form P = (I - K H) P (I - K H)^T + K R K^T: symmetric and positive
         # semi-definite by construction, even with rounding errors or a suboptimal gain,
         # where the short form (I - K H) P slowly loses both (Bucy & Joseph 1968).
-        IKH = _I - K @ H
-        Pn = IKH @ P @ IKH.T + K @ m.R @ K.T
-        Pn += Pn.T
-        Pn *= 0.5
-        self.P = Pn
+        IKH = _I - K.dot(H)
+        Pn = IKH.dot(P).dot(IKH.T) + K.dot(m.R).dot(K.T)
+        self.P = _symmetrised(Pn)
         return UpdateResult("accepted", d2, m.gate)
 
     def _apply_odom_gyro(self, m: _Meas, x: np.ndarray, P: np.ndarray) -> UpdateResult:
@@ -624,17 +655,23 @@ class Ekf:
             S^-1 = [[S_oo^-1 + a a^T / s, -a / s], [-a^T / s, 1 / s]],  a = S_oo^-1 S_og
 
         then ``K = P H^T S^-1`` and the Joseph form, as for every update. (Plain floats for
-        the small parts: a numpy call costs about a microsecond whatever its size.)"""
+        the small parts: a numpy call costs about a microsecond whatever its size; the
+        products are ``ndarray.dot``, the same BLAS calls as ``np.dot`` without its
+        dispatch.)"""
         th, vx, vy, w, b = x[2:7].tolist()
         c, s = math.cos(th), math.sin(th)
         vxb, vyb = c * vx + s * vy, -s * vx + c * vy
         rows = m.rows
         no = len(rows)
-        zl = m.z.tolist()
-        if no == 3:
-            H = np.array(((0.0, 0.0, vyb, c, s, 0.0, 0.0), (0.0, 0.0, -vxb, -s, c, 0.0, 0.0),
-                          (0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0),
-                          (0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0)))
+        zl = m.z
+        if no == 3:  # H = [[0, 0, vyb, c, s, 0, 0], [0, 0, -vxb, -s, c, 0, 0], e5, e5 + e6]
+            H = self._H4
+            H[0, 2] = vyb
+            H[0, 3] = c
+            H[0, 4] = s
+            H[1, 2] = -vxb
+            H[1, 3] = -s
+            H[1, 4] = c
             nu = [zl[0] - vxb, zl[1] - vyb, zl[2] - w, zl[3] - w - b]
         else:
             full = (((0.0, 0.0, vyb, c, s, 0.0, 0.0), vxb),
@@ -642,8 +679,8 @@ class Ekf:
                     ((0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0), w))
             H = np.array([full[r][0] for r in rows] + [(0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0)])
             nu = [zl[i] - full[r][1] for i, r in enumerate(rows)] + [zl[no] - w - b]
-        PHt = np.dot(P, H.T)  # (7, n+1)
-        S = np.dot(H, PHt)
+        PHt = P.dot(H.T)  # (7, n+1)
+        S = H.dot(PHt)
         S += m.R
         Sl = S.tolist()
         sg = Sl[no][no]
@@ -677,10 +714,10 @@ class Ekf:
                 return UpdateResult("invalid", d2o, m.gate, parts=("invalid", "invalid"))
             r = 1.0 / sc
             p0, p1, p2 = q0 * r, q1 * r, q2 * r
-            Si = [[a00 + q0 * p0, a01 + q0 * p1, a02 + q0 * p2, -p0],
-                  [a01 + q1 * p0, a11 + q1 * p1, a12 + q1 * p2, -p1],
-                  [a02 + q2 * p0, a12 + q2 * p1, a22 + q2 * p2, -p2],
-                  [-p0, -p1, -p2, r]]
+            Si = np.array((a00 + q0 * p0, a01 + q0 * p1, a02 + q0 * p2, -p0,  # (flat: the
+                           a01 + q1 * p0, a11 + q1 * p1, a12 + q1 * p2, -p1,  # cheapest array)
+                           a02 + q2 * p0, a12 + q2 * p1, a22 + q2 * p2, -p2,
+                           -p0, -p1, -p2, r)).reshape(4, 4)
             R = m.R
         elif ok_o and ok_g:
             parts = ("accepted", "accepted")
@@ -702,14 +739,12 @@ class Ekf:
             H, PHt, R, Si, nu = H[no:], PHt[:, no:], m.R[no:, no:], [[1.0 / sg]], nu[no:]
         else:
             return UpdateResult("gated", d2o, m.gate, parts=("gated", "gated"))
-        K = np.dot(PHt, Si)  # K = P H^T S^-1
-        self.x = x + np.dot(K, nu)  # a new array: history snapshots keep references
-        IKH = _I - np.dot(K, H)  # Joseph form, see _apply
-        Pn = np.dot(np.dot(IKH, P), IKH.T)
-        Pn += np.dot(np.dot(K, R), K.T)
-        Pn = Pn + Pn.T
-        Pn *= 0.5
-        self.P = Pn
+        K = PHt.dot(Si)  # K = P H^T S^-1
+        self.x = x + K.dot(nu)  # a new array: history snapshots keep references
+        IKH = _I - K.dot(H)  # Joseph form, see _apply
+        Pn = IKH.dot(P).dot(IKH.T)
+        Pn += K.dot(R).dot(K.T)
+        self.P = _symmetrised(Pn)
         return UpdateResult("accepted", d2o, m.gate, parts=parts)
 
     def _reset_pose(self, m: _Meas) -> None:
@@ -731,7 +766,7 @@ class Ekf:
         # x and P are never modified in place (every step makes new arrays), so the snapshot
         # can keep references
         self._hist.append(_Snap(self.t_ns, self.x, self.P, m, self._gated_run, status))
-        horizon = self.t_ns - int(self.cfg.history_s * 1e9)
+        horizon = self.t_ns - self._history_ns
         while len(self._hist) > 1 and self._hist[0].t_ns < horizon:
             self._base = self._hist.popleft()
 

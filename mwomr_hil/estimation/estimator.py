@@ -30,7 +30,8 @@ which components it fuses, gives its noise, and has its own Mahalanobis gate. YA
       reset_after_gated: 10
       odom:  {enabled: true, fuse: [vx_b, vy_b, omega], speed_sigma: 0.05,
               speed_sigma_rel: 0.02, counts_per_rev: 1320, gate_probability: 0.99999,
-              consistency_gate: 6.0}   # wheel residual + gyro check (OdomFusion)
+              consistency_gate: 6.0,   # wheel residual + gyro check (OdomFusion)
+              isolate_stuck_wheel: true}
       gyro:  {enabled: true, sigma: 0.001, gate_probability: 0.99999,
               delay_s: null}      # null: half the IMU sample period (plant.sensors.imu)
       lidar: {enabled: true, fuse: [x, y, theta], sigma: [], gate_probability: 0.9999,
@@ -59,7 +60,8 @@ from ..plant.sensors import (RoomMap, SensorConfigError, _as_mapping, _dataclass
 from .ekf import ODOM_ROWS, POSE_ROWS, Ekf, EkfConfig, Estimate, UpdateResult
 from .lidar_loc import LidarLocalizer, LocalizerConfig, ScanFit
 
-__all__ = ["OdomFusion", "GyroFusion", "LidarFusion", "EstimatorConfig", "EkfEstimator"]
+__all__ = ["OdomFusion", "GyroFusion", "LidarFusion", "EstimatorConfig", "EkfEstimator",
+           "isolate_stuck_wheel", "three_wheel_odometry", "WHEEL_NULL", "WHEEL_YAW"]
 
 
 def _check_fuse(fuse: tuple, allowed: Sequence[str], where: str) -> list[str]:
@@ -79,6 +81,101 @@ def _check_p(p: float, where: str) -> list[str]:
                                       "(1: no gate)"]
 
 
+#: the redundant wheel combination: ``n . w = 0`` for every body velocity (the null space of
+#: Eq. 1, spec Eq. 6), and the yaw-rate row of Eq. (1) without its factor (R/4)/(L+W)
+WHEEL_NULL = (1.0, 1.0, -1.0, -1.0)
+WHEEL_YAW = (1.0, -1.0, -1.0, 1.0)
+
+
+def three_wheel_odometry(w: Sequence[float], var: Sequence[float], k: int,
+                         robot: RobotParams = PAPER) -> tuple[list[float], list[list[float]]]:
+    """Body velocity ``[xdot_b, ydot_b, thetadot]`` (Eq. 1) from the wheels other than ``k``
+    (0-based) and its covariance, from wheel speeds ``w`` [rad/s] with variances ``var``.
+
+    Wheel k's speed is the one the other three imply through ``n . w = 0``
+    (:data:`WHEEL_NULL`): ``w_k' = w_k - (n . w) / n_k``, the others unchanged; so
+    ``z = J T w`` with ``J`` the matrix of Eq. (1) and ``T = I - e_k n^T / n_k``, whose column
+    k is zero (wheel k's reading drops out), and ``R = G diag(var) G^T`` with ``G = J T``, the
+    same per-wheel noise model as the four-wheel odometry. This is the 3x3 solve of the three
+    wheels' inverse kinematics (``w' `` is the one speed vector without a null-space part that
+    agrees with them; any three rows of the inverse kinematics are independent because every
+    ``n_j`` is nonzero)."""
+    r4 = robot.R / 4.0
+    t4 = r4 / robot.LW
+    J = ((-r4, r4, -r4, r4), (r4, r4, r4, r4),
+         (t4 * WHEEL_YAW[0], t4 * WHEEL_YAW[1], t4 * WHEEL_YAW[2], t4 * WHEEL_YAW[3]))
+    n, nk = WHEEL_NULL, WHEEL_NULL[k]
+    G = [[0.0 if j == k else row[j] - row[k] * n[j] / nk for j in range(4)] for row in J]
+    z = [sum(g[j] * w[j] for j in range(4)) for g in G]
+    R = [[sum(G[a][j] * G[b][j] * var[j] for j in range(4)) for b in range(3)] for a in range(3)]
+    return z, R
+
+
+def isolate_stuck_wheel(w: Sequence[float], var: Sequence[float], rate: float,
+                        var_rate: float, gate: float, robot: RobotParams = PAPER
+                        ) -> tuple[int, list[float], list[list[float]]] | None:
+    """Which wheel of a sample judged faulty (both residuals beyond the gate, see
+    OdomFusion.consistency_gate) is a stuck encoder, and the odometry of the other three:
+    ``(k, z, R)`` (k 0-based), or None when the evidence does not name one wheel.
+
+    ``w``/``var``: the four wheel speeds [rad/s] and their variances; ``rate``/``var_rate``:
+    the gyro's yaw rate minus the bias estimate and its variance; ``gate`` [sigma].
+
+    **What the two residuals can tell.** Let the measured speeds be ``m = w + f e_k``, a
+    fault f on wheel k alone (e_k the unit vector; true speeds w). With
+    ``n = [1, 1, -1, -1]`` (``n . w = 0`` for every body velocity: Eq. 1's null space, spec
+    Eq. 6) and ``t = [1, -1, -1, 1]`` (the yaw-rate row of Eq. 1, ``thetadot = c t . w``,
+    ``c = (R/4)/(L+W)``; the twin's ``(w1 + w4) - (w2 + w3)``, whose body follows Eq. 7),
+    the residuals are linear in f::
+
+        r = n . m            = n_k f      (the wheel residual)
+        d = c t . m - rate   = c t_k f    (odometry yaw rate - gyro)
+
+    so ``(sign r, sign d) = sign(f) (n_k, t_k)``: (+, +) for wheel 1, (+, -) wheel 2,
+    (-, -) wheel 3, (-, +) wheel 4 when f > 0, the opposite when f < 0. The patterns differ,
+    but the fault's sign is not known, and wheel 3's pattern is minus wheel 1's
+    (``n_3 = -n_1``, ``t_3 = -t_1``), wheel 4's minus wheel 2's: a fault +f on wheel 1 and -f
+    on wheel 3 give the same r and d. **The sign pattern names a diagonal pair, not a
+    wheel**: {1, 3} when ``d = +c r`` (r and d of one sign), {2, 4} when ``d = -c r``. No
+    test on r and d can do better: the two hypotheses differ by the speeds ``f (e_1 + e_3)``,
+    which lie in the range of the inverse kinematics (``n . (e_1 + e_3) = 0``): by Eq. 1 a
+    diagonal translation ``(R/4) (-2, 2, 0) f`` at zero yaw rate, which neither the null
+    space nor the gyro sees (likewise ``e_2 + e_4``: ``(R/4) (2, 2, 0) f``).
+
+    **The third piece of evidence.** A stuck encoder reads no counts: speed exactly 0. Of the
+    named pair, the wheel that reads 0 while its partner does not is taken as stuck (the
+    other hypothesis needs the partner's encoder to read wrong counts while the zero-reading
+    wheel happens to be at rest). The decision, which wants every piece clear, else None
+    (the sample is dropped as before):
+
+    1. for each wheel k, the three-wheel odometry without it (:func:`three_wheel_odometry`)
+       and its yaw rate against the gyro, ``d_k = d - c (t_k / n_k) r`` (the same for both
+       wheels of a pair: ``t_k / n_k`` is +1 for wheels 1 and 3, -1 for 2 and 4), within
+       ``gate`` sigmas (its variance from the three-wheel R plus ``var_rate``): the fault
+       fits that wheel within the noise;
+    2. the wheels that fit are of one pair (a fault on two wheels, or a residual pair too
+       small to tell, fits neither or both);
+    3. exactly one wheel of that pair reads 0, and it fits.
+    """
+    fits = []
+    for k in range(4):
+        z, R = three_wheel_odometry(w, var, k, robot)
+        dk = z[2] - rate
+        if dk * dk <= gate * gate * (R[2][2] + var_rate):
+            fits.append((k, z, R))
+    pairs = {k % 2 for k, _, _ in fits}  # 0-based: wheels 1, 3 -> 0; wheels 2, 4 -> 1
+    if len(pairs) != 1:
+        return None
+    p = pairs.pop()
+    zero = [k for k in (p, p + 2) if w[k] == 0.0]
+    if len(zero) != 1:
+        return None
+    for k, z, R in fits:
+        if k == zero[0]:
+            return k, z, R
+    return None
+
+
 @dataclass(frozen=True)
 class OdomFusion:
     enabled: bool = True
@@ -93,12 +190,18 @@ class OdomFusion:
     #: sample with ``|r| > consistency_gate * sigma_r`` (sigma_r from the same per-wheel
     #: variances as R) is *suspect*: a wheel slips or an encoder failed, or (in the twin,
     #: whose wheels are independent states) the wheels fight without any sensor fault. The
-    #: gyro decides: the suspect odometry is dropped (the gyro fused alone) only when its yaw
-    #: rate also disagrees with the gyro's (minus the bias estimate) by more than the same
-    #: number of sigmas; without a gyro sample of its period, on the wheel residual alone.
-    #: A stuck or slipping wheel moves both residuals, wheels that merely fight move only r.
-    #: 0: off
+    #: gyro decides: the suspect odometry is faulty (``encoders.inconsistent``) only when its
+    #: yaw rate also disagrees with the gyro's (minus the bias estimate) by more than the same
+    #: number of sigmas; without a gyro sample of its period, on the wheel residual alone. A
+    #: faulty sample is fused from three wheels if one stuck wheel is named
+    #: (``isolate_stuck_wheel``), else dropped (the gyro fused alone). A stuck or slipping
+    #: wheel moves both residuals, wheels that merely fight move only r. 0: off
     consistency_gate: float = 6.0
+    #: a sample the gate judges faulty is fused from the other three wheels instead of being
+    #: dropped when the evidence names one stuck wheel (:func:`isolate_stuck_wheel`: the
+    #: residuals name a diagonal pair, the wheel of it that reads no counts is the stuck one;
+    #: counted ``encoders.isolated.wheelK``); false: always drop
+    isolate_stuck_wheel: bool = True
     #: "midpoint" (stamp the interval-mean velocity at the interval's middle) or "end"
     stamp: str = "midpoint"
 
@@ -270,6 +373,8 @@ class EkfEstimator:
         self._beams = self.cfg.lidar.beams
         self._odom_rows = tuple(ODOM_ROWS.index(f) for f in self.cfg.odom.fuse)
         self._gyro_R = np.array([[self.cfg.gyro.sigma ** 2]])
+        self._gyro_var = self.cfg.gyro.sigma ** 2
+        self._r4, self._lw = robot.R / 4.0, robot.LW  # Eq. (1)'s R/4 and L + W
         d = self.cfg.gyro.delay_s
         self.gyro_delay_ns = int(round((0.5 / imu_rate_hz if d is None else d) * 1e9))
         #: a measurement waiting for its partner of the same stamp (odometry <-> gyro)
@@ -319,7 +424,7 @@ class EkfEstimator:
         """Wheel encoder sample: cumulative ``counts`` (preferred) and/or ``omega``
         [rad/s], wheels 1..4. Returns True if it was fused."""
         src = "encoders"
-        self.counters[f"{src}.received"] += 1
+        self.counters["encoders.received"] += 1
         if not self.cfg.odom.enabled:
             return False
         try:
@@ -350,8 +455,9 @@ class EkfEstimator:
                 return False  # the first sample only sets the baseline
             dt = (t_ns - prev[0]) * 1e-9
             q = 2.0 * math.pi / cpr  # [rad/count]
-            pc = prev[1]
-            speed = [(c[i] - pc[i]) * q / dt for i in range(4)]  # [rad/s] interval mean
+            (p1, p2, p3, p4), (c1, c2, c3, c4) = prev[1], c
+            speed = [(c1 - p1) * q / dt, (c2 - p2) * q / dt, (c3 - p3) * q / dt,
+                     (c4 - p4) * q / dt]  # [rad/s] interval mean
             quant_var = (q / dt) ** 2 / 6.0  # two truncations, each uniform on [0, q)
             stamp = t_ns - (t_ns - prev[0]) // 2 if cfg.stamp == "midpoint" else t_ns
         elif omega is not None:
@@ -368,28 +474,36 @@ class EkfEstimator:
             stamp = t_ns
         else:
             return self._bad(src, "empty")
-        if max(abs(v) for v in speed) > cfg.max_wheel_speed:
+        if max(map(abs, speed)) > cfg.max_wheel_speed:
             return self._bad(src, "implausible_speed")
-        var = [quant_var + (cfg.speed_sigma + cfg.speed_sigma_rel * abs(v)) ** 2 for v in speed]
+        ss, sr = cfg.speed_sigma, cfg.speed_sigma_rel
+        w1, w2, w3, w4 = speed
+        var = [quant_var + (ss + sr * abs(w1)) ** 2, quant_var + (ss + sr * abs(w2)) ** 2,
+               quant_var + (ss + sr * abs(w3)) ** 2, quant_var + (ss + sr * abs(w4)) ** 2]
         g = cfg.consistency_gate
         suspect = False
         if g > 0.0:  # the redundant wheel equation (see OdomFusion.consistency_gate)
             r = speed[0] + speed[1] - speed[2] - speed[3]
             suspect = r * r > g * g * (var[0] + var[1] + var[2] + var[3])
             if suspect:
-                self.counters[f"{src}.suspect"] += 1
+                self.counters["encoders.suspect"] += 1
         z, R = self._odom_from_speeds(speed, var)
-        if suspect:  # its yaw rate and variance, for the gyro check (_odom_rejected)
+        if suspect:  # its yaw rate, variance and speeds, for the gyro check (_odom_decision)
             if len(self._suspects) >= 8:
                 del self._suspects[min(self._suspects)]
-            self._suspects[stamp] = (z[2], R[2][2])
+            self._suspects[stamp] = (z[2], R[2][2], speed, var)
         # built here from validated, finite speeds: R = J diag(var > 0) J^T is positive
         # definite (J has rank 3), so the filter's own input checks can be skipped
-        rows = self._odom_rows
-        if len(rows) != 3:
-            z = [z[i] for i in rows]
-            R = [[R[i][j] for j in rows] for i in rows]
+        z, R = self._fused_rows(z, R)
         return self._ready("odom", stamp, z, R)
+
+    def _fused_rows(self, z: list[float], R: list[list[float]]
+                    ) -> tuple[list[float], list[list[float]]]:
+        """The rows of ``odom.fuse`` of a full body-velocity measurement."""
+        rows = self._odom_rows
+        if len(rows) == 3:
+            return z, R
+        return [z[i] for i in rows], [[R[i][j] for j in rows] for i in rows]
 
     # ---------------------------------------------------------------- odometry + gyro
     def _ready(self, kind: str, stamp: int, z: Any, R: Any) -> bool:
@@ -403,9 +517,10 @@ class EkfEstimator:
             self._pending = None
             if p[0] != kind and p[1] == stamp:
                 odom, gyro = ((z, R), (p[2], p[3])) if kind == "odom" else ((p[2], p[3]), (z, R))
-                if self._odom_rejected(stamp, gyro):
+                fused = self._odom_decision(stamp, odom, gyro)
+                if fused is None:
                     return self._submit_one(("gyro", stamp, gyro[0], gyro[1]))
-                return self._submit_odom_gyro(stamp, odom, gyro)
+                return self._submit_odom_gyro(stamp, fused, gyro)
             self._submit_one(p)
         other = self.cfg.gyro if kind == "odom" else self.cfg.odom
         if other.enabled:
@@ -421,31 +536,49 @@ class EkfEstimator:
             self._pending = None
             self._submit_one(p)
 
-    def _odom_rejected(self, stamp: int, gyro: tuple[float, float] | None) -> bool:
-        """The wheel-consistency decision for the odometry of ``stamp`` (see
-        OdomFusion.consistency_gate): True = drop it. Only a suspect sample can be dropped;
-        with the gyro of its period (or the latest gyro sample within one IMU period), only
-        if its yaw rate disagrees with the gyro's too."""
+    def _odom_decision(self, stamp: int, odom: tuple[list, list],
+                       gyro: tuple[float, float] | None) -> tuple[list, list] | None:
+        """The wheel-consistency decision for the odometry ``odom`` = (z, R) of ``stamp``
+        (see OdomFusion.consistency_gate): the odometry to fuse -- ``odom`` itself, or the
+        three-wheel one of an isolated stuck wheel -- or None: drop it. Only a suspect sample
+        is judged; with the gyro of its period (or the latest gyro sample within one IMU
+        period) it is faulty only if its yaw rate disagrees with the gyro's too, and then
+        :func:`isolate_stuck_wheel` may name the wheel; without a gyro sample the wheel
+        residual alone decides (dropped: no second residual, no wheel named)."""
         sus = self._suspects.pop(stamp, None)
         if sus is None:
-            return False
+            return odom
         lg = self._last_gyro
         if gyro is None and lg is not None and abs(lg[0] - stamp) <= self._gyro_tol_ns:
             gyro = (lg[1], lg[2])  # no gyro sample of this stamp: the nearest one, one period
+        cfg = self.cfg.odom
         if gyro is not None:
-            g = self.cfg.odom.consistency_gate
-            d = sus[0] - (gyro[0] - float(self.ekf.x[6]))  # odometry yaw rate - (gyro - b_g)
-            if d * d <= g * g * (sus[1] + gyro[1] + float(self.ekf.P[6, 6])):
+            g = cfg.consistency_gate
+            rate = gyro[0] - float(self.ekf.x[6])  # the gyro minus the bias estimate
+            var_rate = gyro[1] + float(self.ekf.P[6, 6])
+            d = sus[0] - rate  # odometry yaw rate - (gyro - b_g)
+            if d * d <= g * g * (sus[1] + var_rate):
                 self.counters["encoders.suspect_explained"] += 1  # the gyro agrees: fuse
-                return False
+                return odom
+            self.counters["encoders.inconsistent"] += 1
+            if cfg.isolate_stuck_wheel:
+                iso = isolate_stuck_wheel(sus[2], sus[3], rate, var_rate, g, self.robot)
+                if iso is not None:
+                    k, z, R = iso
+                    self.counters["encoders.isolated"] += 1
+                    self.counters[f"encoders.isolated.wheel{k + 1}"] += 1
+                    return self._fused_rows(z, R)
+            return None
         self.counters["encoders.inconsistent"] += 1
-        return True
+        return None
 
     def _submit_one(self, p: tuple[str, int, Any, Any]) -> bool:
         kind, stamp, z, R = p
         if kind == "odom":
-            if self._odom_rejected(stamp, None):  # no gyro of its period: the residual decides
+            fused = self._odom_decision(stamp, (z, R), None)  # no gyro sample of its period
+            if fused is None:
                 return False
+            z, R = fused
             return self.ekf._submit("odom", stamp, np.array(z), np.array(R), self._odom_rows,
                                     self.cfg.odom.gate_probability, "odom").accepted
         return self.ekf._submit("gyro", stamp, np.array([z]), self._gyro_R, (0,),
@@ -454,10 +587,13 @@ class EkfEstimator:
     def _submit_odom_gyro(self, stamp: int, odom: tuple[list, list],
                           gyro: tuple[float, float]) -> bool:
         z, R = odom
-        n = len(z)
-        Rf = [row + [0.0] for row in R]
-        Rf.append([0.0] * n + [gyro[1]])
-        return self.ekf._submit("odom_gyro", stamp, np.array(z + [gyro[0]]), np.array(Rf),
+        if len(z) == 3:  # R = blockdiag(R_odom, r_g), from a flat tuple (the cheapest array)
+            (a, b, c), (d, e, f), (g, h, i) = R
+            Rf = np.array((a, b, c, 0.0, d, e, f, 0.0, g, h, i, 0.0, 0.0, 0.0, 0.0,
+                           gyro[1])).reshape(4, 4)
+        else:
+            Rf = np.array([row + [0.0] for row in R] + [[0.0] * len(z) + [gyro[1]]])
+        return self.ekf._submit("odom_gyro", stamp, z + [gyro[0]], Rf,
                                 self._odom_rows, self.cfg.odom.gate_probability, "odom",
                                 self.cfg.gyro.gate_probability, "gyro").accepted
 
@@ -465,8 +601,7 @@ class EkfEstimator:
                           ) -> tuple[list[float], list[list[float]]]:
         """Eq. (1), ``[xdot_b, ydot_b, thetadot] = (R/4) [[-1, 1, -1, 1], [1, 1, 1, 1],
         [1, -1, -1, 1]/(L+W)] w``, and its covariance ``J diag(var) J^T``, in floats."""
-        r4 = self.robot.R / 4.0
-        lw = self.robot.LW
+        r4, lw = self._r4, self._lw
         w1, w2, w3, w4 = w
         z = [r4 * (-w1 + w2 - w3 + w4), r4 * (w1 + w2 + w3 + w4),
              r4 * (w1 - w2 - w3 + w4) / lw]
@@ -484,7 +619,7 @@ class EkfEstimator:
     def on_imu(self, t_ns: int, gyro_z: float, accel: Sequence[float] | None = None) -> bool:
         """IMU sample: gyro z [rad/s] (accel x, y [m/s^2] is checked but not fused)."""
         src = "imu"
-        self.counters[f"{src}.received"] += 1
+        self.counters["imu.received"] += 1
         if not self.cfg.gyro.enabled:
             return False
         try:
@@ -508,7 +643,7 @@ class EkfEstimator:
         # the rate at the middle of the sample period; the first sample after the filter's
         # start, at its start (the twin's first gyro sample is the instantaneous rate)
         stamp = max(t_ns - self.gyro_delay_ns, self._t0)
-        return self._ready("gyro", stamp, g, self.cfg.gyro.sigma ** 2)
+        return self._ready("gyro", stamp, g, self._gyro_var)
 
     # ---------------------------------------------------------------- lidar
     def on_scan(self, t_ns: int, scan: Any) -> bool:
@@ -537,7 +672,7 @@ class EkfEstimator:
             return False
         self._scan_last_t = t_ns
         self._flush()
-        nonfinite = int((~np.isfinite(r)).sum())
+        nonfinite = r.shape[0] - int(np.count_nonzero(np.isfinite(r)))
         if nonfinite:
             self.counters[f"{src}.beams_nonfinite"] += nonfinite
         prior = self.ekf.pose_at(t_ns)
@@ -567,6 +702,12 @@ class EkfEstimator:
         measurement is fused first)."""
         self._flush()
         return self.ekf.estimate(int(t_ns))
+
+    def output(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pose, global velocity and the pose's 3x3 covariance at ``t_ns``: the same floats
+        as :meth:`estimate`, for a control step (:meth:`Ekf.output`)."""
+        self._flush()
+        return self.ekf.output(int(t_ns))
 
     def health(self) -> dict[str, Any]:
         """All counters (front end and filter), for the node's status and the report."""
