@@ -9,7 +9,8 @@ difference).
 Runs ``run_trial_inprocess`` on every trial of the experiments given (default: the paper
 lemniscate's four controllers, the paper circle under saturation and the fault-injection
 experiment) and compares every array of each ``TrialResult`` with ``numpy.array_equal``,
-its events, fault reason and fault counters, and the report metrics
+its events, fault reason and fault counters, the estimator's health counters (gated,
+dropped, isolated ...), and the report metrics
 (``mwomr_hil.experiment.metrics.compute_metrics``) exactly; on a difference it prints the
 largest absolute change of each array and of each metric.
 """
@@ -34,20 +35,22 @@ def run_all(paths: list[str], duration: float | None) -> dict[str, Any]:
 
     from mwomr_hil.experiment.config import load_experiment
     from mwomr_hil.experiment.metrics import compute_metrics
-    from mwomr_hil.experiment.runner import run_trial_inprocess
+    from mwomr_hil.experiment.runner import make_feedback, run_trial_inprocess
     out: dict[str, Any] = {}
     for path in paths:
         exp = load_experiment(path)
         for trial in exp.trials:
             if duration is not None:
                 trial = dataclasses.replace(trial, duration_s=duration)
-            res = run_trial_inprocess(trial)
+            fb = make_feedback(trial)
+            res = run_trial_inprocess(trial, feedback=fb)
+            health = getattr(getattr(fb, "estimator", None), "health", dict)()
             arrays = {f.name: np.asarray(getattr(res, f.name)) for f in fields(res)
                       if isinstance(getattr(res, f.name), np.ndarray)}
             out[f"{path}:{trial.name}"] = {
                 "arrays": arrays, "events": list(res.events), "faulted": res.faulted,
                 "fault_counters": res.meta.get("fault_counters"),
-                "metrics": compute_metrics(res, trial)}
+                "estimator_health": health, "metrics": compute_metrics(res, trial)}
             print(f"ran {path}:{trial.name}: {res.samples} samples, faulted={res.faulted}",
                   flush=True)
     return out
@@ -90,9 +93,9 @@ def compare(before: dict[str, Any], after: dict[str, Any]) -> int:
             elif not np.array_equal(x, y, equal_nan=x.dtype.kind == "f"):
                 d = np.nanmax(np.abs(x.astype(float) - y.astype(float)))
                 diffs.append(f"  array {k}: max |diff| {d:.3g}")
-        for k in ("events", "faulted", "fault_counters"):
-            if b[k] != a[k]:
-                diffs.append(f"  {k}: {b[k]!r} -> {a[k]!r}")
+        for k in ("events", "faulted", "fault_counters", "estimator_health"):
+            if b.get(k) != a.get(k):
+                diffs.append(f"  {k}: {b.get(k)!r} -> {a.get(k)!r}")
         fb, fa = _flat(b["metrics"]), _flat(a["metrics"])
         for k in sorted(set(fb) | set(fa)):
             if not _same(fb.get(k), fa.get(k)):
