@@ -107,6 +107,24 @@ def test_pure_function_of_time_any_order() -> None:
         np.testing.assert_array_equal(d.torque(float(t[k])), whole[k])
 
 
+@pytest.mark.parametrize("comp", [
+    {"type": "random", "bound": 0.02, "hold_s": 0.5, "seed": 3},
+    {"type": "random", "bound": [0.01, 0.02, 0.03, 0.04], "hold_s": [0.1, 0.2, 0.3, 0.5]},
+    {"type": "random", "bound": 0.02, "hold_s": 0.013, "wheels": [2, 3]}])
+def test_random_at_one_time_is_the_array_value_bit_for_bit(comp: dict) -> None:
+    # one time (the twin's accel, Eq. 8) hashes on Python ints, many times on uint64 arrays:
+    # the same SplitMix64 bits, so the same floats, at negative times (int64 -> uint64 wrap)
+    # and interval edges too
+    d = Disturbance([comp], seed=7)
+    t = np.concatenate([np.random.default_rng(1).uniform(-50.0, 500.0, 3000),
+                        np.arange(0.0, 3.0, 0.0005), [-0.5, 0.0, 0.5, 1e6]])
+    many = d.torque(t)
+    for k in range(0, t.size, 3):
+        one = d.torque(float(t[k]))
+        assert one.shape == (4,) and np.array_equal(one, many[k]), (t[k], one, many[k])
+    assert np.all(np.abs(many) <= np.asarray(comp["bound"]))  # Eq. (10): |delta| <= bound
+
+
 def test_D_bound_eq20() -> None:
     d = Disturbance([{"type": "constant", "value": [0.1, 0.2, 0.3, 0.4]}])
     # Eq. (20): |D1|,|D2| <= sqrt2 * hypot(B1+B3, B2+B4) = sqrt2 * hypot(0.4, 0.6);

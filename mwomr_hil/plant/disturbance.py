@@ -57,6 +57,18 @@ def _splitmix64(x: np.ndarray) -> np.ndarray:
         return z ^ (z >> np.uint64(31))
 
 
+_M64 = 0xFFFFFFFFFFFFFFFF
+
+
+def _splitmix64_int(z: int) -> int:
+    """:func:`_splitmix64` of one value on Python ints (the same uint64 arithmetic, bit for
+    bit): a few integer operations where the array version pays numpy's per-call overhead."""
+    z = (z + 0x9E3779B97F4A7C15) & _M64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
+    return z ^ (z >> 31)
+
+
 def _u64(v: int) -> np.ndarray:
     return np.array([v & 0xFFFFFFFFFFFFFFFF], dtype=np.uint64)
 
@@ -76,6 +88,10 @@ class _Component:
         # key differs per wheel: it reduces its hashing to one row per hold interval instead)
         if all(bool(np.all(v == v[0])) for v in self.p.values()):
             object.__setattr__(self, "_p1", {k: v[:1] for k, v in self.p.items()})
+        if self.type == "random":  # the per-wheel hash keys: constant, computed once
+            key = _splitmix64(_splitmix64(_u64(self.seed)) ^ np.arange(4, dtype=np.uint64))
+            object.__setattr__(self, "_key", key)
+            object.__setattr__(self, "_key_int", [int(k) for k in key])
 
     def torque(self, t: np.ndarray) -> np.ndarray:
         """Component value at times t [s], shape (len(t), 4) [N m]."""
@@ -106,8 +122,10 @@ class _Component:
         else:  # random: uniform in [-bound, bound], constant per hold interval
             p1 = self.__dict__.get("_p1")
             if p1 is not None:  # one hold_s: hash each interval of t once
-                n1, inv = np.unique(np.floor(tt / p1["hold_s"]).astype(np.int64),
-                                    return_inverse=True)
+                n1 = np.floor(tt / p1["hold_s"]).astype(np.int64)
+                if n1.shape[0] == 1:  # one time (the twin's accel, Eq. 8): nothing to share
+                    return self._random(n1.view(np.uint64), p)
+                n1, inv = np.unique(n1, return_inverse=True)
                 return self._random(n1[:, None].view(np.uint64), p)[inv.reshape(-1)]
             n = np.floor(tt / p["hold_s"]).astype(np.int64).view(np.uint64)  # (N, 4)
             out = self._random(n, p)
@@ -115,7 +133,16 @@ class _Component:
 
     def _random(self, n: np.ndarray, p: dict[str, np.ndarray]) -> np.ndarray:
         """The random component's value in the hold intervals n (uint64, (M, 4) or (M, 1))."""
-        key = _splitmix64(_splitmix64(_u64(self.seed)) ^ np.arange(4, dtype=np.uint64))
+        if n.shape[0] == 1:  # one time (the twin's accel, Eq. 8): on ints, the same bits
+            row = n[0].tolist()
+            ns = row * 4 if len(row) == 1 else row
+            sm = _splitmix64_int
+            bound = p["bound"].tolist()
+            bound = bound * 4 if len(bound) == 1 else bound
+            vals = [b * (2.0 * (float(sm(sm(k ^ m) ^ m) >> 11) * (1.0 / 9007199254740992.0))
+                         - 1.0) for k, m, b in zip(self.__dict__["_key_int"], ns, bound)]
+            return np.array([vals])
+        key = self.__dict__["_key"]
         hsh = _splitmix64(_splitmix64(key[None, :] ^ n) ^ n)
         unit = (hsh >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)  # [0,1)
         return p["bound"] * (2.0 * unit - 1.0)  # type: ignore[no-any-return]
