@@ -106,6 +106,9 @@ def compare(before: dict[str, Any], after: dict[str, Any]) -> int:
             print("\n".join(diffs))
         else:
             print(f"identical {name} ({len(b['arrays'])} arrays, {len(fb)} metric values)")
+    for name in after.keys() - before.keys():  # a trial the saved run did not have
+        print(f"NEW {name} (not in the saved run)")
+        bad += 1
     return 1 if bad else 0
 
 

@@ -560,3 +560,37 @@ def test_reopen_zeroes_only_a_bridge_that_drove_the_motors() -> None:
         assert b.link_up and b.counters["reopened"] == 1
         after = sink.commands()[n:]
         assert ([c["Enable"] for c in after] == [0, 0]) if driven else after == [], after
+
+
+def test_sample_arriving_between_the_check_and_the_hold_releases_the_command() -> None:
+    # the race the hold must survive (review): the I/O thread takes sample 5's time frame
+    # after command() found sample 5 unknown but before it stored the held command. Before,
+    # the command then waited the whole hold_s (20 ms, a lockstep stall) and was counted
+    # held_timeout; now the sample's bookkeeping and the hold are one step under _tx_lock.
+    now = [0]
+    sink = _Sink()
+    proto = sink.protocol
+    b = Bridge(sink, load_profile("paper_robot"),  # type: ignore[arg-type]
+               BridgeConfig(stamp_mode="mcu", epoch_ns=0), mono_ns=lambda: now[0])
+    for f in _sample_frames(proto, 4, 40_000, [0] * 4, [0.0] * 4):
+        b.handle_frame(f)
+    io: list[threading.Thread] = []
+    check = b._ahead
+
+    def ahead(stamp: int | None) -> bool:
+        r = check(stamp)
+        t = threading.Thread(target=b.handle_frame,
+                             args=(_sample_frames(proto, 5, 50_000, [0] * 4, [0.0] * 4)[0],))
+        t.start()
+        t.join(0.2)  # it waits for the lock command() holds (before: it ran through at once)
+        io.append(t)
+        return r
+
+    b._ahead = ahead  # type: ignore[method-assign]
+    b.command([2.0, 0, 0, 0], stamp_ns=50_000_000)
+    io[0].join(5.0)
+    assert not io[0].is_alive()
+    assert [c["RefCounter"] for c in sink.commands()] == [5, 5]  # sent when the sample came
+    assert b._held is None and b.error_counts().get("held_timeout", 0) == 0
+    with pytest.raises(ValueError, match="hold_s = 0.1 must be shorter than deadman_s"):
+        BridgeConfig(hold_s=0.1, deadman_s=0.08)

@@ -338,3 +338,21 @@ def test_exponential_overflow_holds_the_gain():
     assert any("last finite gain held" in e for e in ev)
     with pytest.raises(ParamError, match="positive odd integer"):
         check_params("bfanftsmc", {"a": float("inf")})
+
+
+def test_powers_give_the_floats_of_array_power_scalar() -> None:
+    # the controllers batch their powers in one np.power call; numpy's `array ** scalar`
+    # (what the array form of Eqs. 23-28 wrote) takes square / sqrt / reciprocal for the
+    # exponents 2, 0.5, -1 and differs from np.power in the last bit in ~5 % of cases, so
+    # NFTSMC with a = 3b (|e|^(a/b - 1) = |e|^2) moved (review finding). Exponents from
+    # spec 5.4's p/q = 5/3 and a/b = 5/3 too.
+    from mwomr_hil.control.smc import _fast_indices, _power, _powers
+    rng = np.random.default_rng(3)
+    x = rng.uniform(0.0, 3.0, 4000).tolist() + [0.0]
+    for e in (2.0, 0.5, -1.0, 5 / 3, 1 / 3, 2.0 - 5 / 3, 1.0, 0.0):
+        with np.errstate(divide="ignore"):
+            want = (np.asarray(x) ** e).tolist()
+        exps = np.full(len(x), e)
+        with np.errstate(divide="ignore"):  # 0 ** negative: inf, as the array form gives
+            assert _powers(x, exps, _fast_indices(exps)) == want, e
+            assert _power(x, e) == want, e

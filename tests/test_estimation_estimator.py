@@ -10,6 +10,7 @@ lemniscate
 from __future__ import annotations
 
 import math
+from typing import Any
 from dataclasses import replace
 from types import SimpleNamespace
 
@@ -326,9 +327,24 @@ def test_three_wheel_odometry_is_the_3x3_solve(k: int) -> None:
                                    rtol=1e-12, atol=1e-14)
 
 
+def _driven(fe: tuple[EkfEstimator, Any], step_counts: list[int], gyro: float,
+            n: int = 30) -> tuple[EkfEstimator, int]:
+    """The estimator after ``n`` consistent 10 ms samples whose counts grow by ``step_counts``
+    (with the gyro at ``gyro``): its velocity is what they imply. Returns it and the next
+    sample's stamp."""
+    est = fe[0]
+    for i in range(n + 1):
+        t = 10_000_000 * (i + 1)
+        est.on_encoders(t, [c * i for c in step_counts])
+        est.on_imu(t, gyro)
+    assert est.counters["encoders.inconsistent"] == 0
+    return est, 10_000_000 * (n + 2)
+
+
 @pytest.mark.parametrize("k", [0, 1, 2, 3])
 def test_stuck_wheel_isolated_hand_computed(k: int) -> None:
-    """Driving straight forward, every wheel at a = 8 counts / 10 ms = 3.808 rad/s, gyro 0;
+    """Driving straight forward, every wheel at a = 8 counts / 10 ms = 3.808 rad/s, gyro 0
+    (30 samples, so that the filter's velocity expects every wheel at a: rule 4); then
     wheel k+1's encoder stuck (reads 0). With n = [1, 1, -1, -1] and t = [1, -1, -1, 1]
     (isolate_stuck_wheel's docstring; Eq. 1 and its null space, spec Eq. 6), the fault is
     f = -a on wheel k+1, so r = n_k f = -n_k a (-3.81, -3.81, +3.81, +3.81 rad/s for wheels
@@ -342,24 +358,27 @@ def test_stuck_wheel_isolated_hand_computed(k: int) -> None:
     so the fused odometry is Eq. (1) of (a, a, a, a): [0, R a, 0] = [0, 0.1142 m/s, 0], with
     the x variance (2 R/4)^2 (two wheels' 0.0537 each) = 2.42e-5 (for wheel 1; every k
     has two of its three wheels on each body row)."""
-    c4 = 8
-    counts = [c4] * 4
-    counts[k] = 0
-    est, _ = fresh()
-    est.on_encoders(10_000_000, [0, 0, 0, 0])
-    est.on_encoders(20_000_000, counts)
-    sus = est._suspects[15_000_000]
+    est, ts = _driven(fresh(), [8, 8, 8, 8], 0.0)  # the filter has learnt the speed a
+    counts = [8 * (ts // 10_000_000 - 1)] * 4  # sample i at (i + 1) x 10 ms had 8 i counts
+    prev = [8 * (ts // 10_000_000 - 2)] * 4
+    counts[k] = prev[k]  # wheel k+1's count does not move: it reads speed 0
+    est.on_encoders(ts, counts)
+    sus = est._suspects[ts - 5_000_000]
     r = sus[2][0] + sus[2][1] - sus[2][2] - sus[2][3]
     n, t = (1, 1, -1, -1), (1, -1, -1, 1)
     assert r == pytest.approx(-n[k] * A8, rel=1e-12)
     assert sus[0] == pytest.approx(-t[k] * 0.0075 / 0.19 * A8, rel=1e-12)
-    est.on_imu(20_000_000, 0.0)
+    accepted = est.ekf.counters["odom.accepted"]
+    est.on_imu(ts, 0.0)
     assert est.counters["encoders.inconsistent"] == 1
     assert est.counters[f"encoders.isolated.wheel{k + 1}"] == 1
     assert est.counters["encoders.isolated"] == 1
-    assert est.ekf.counters["odom.accepted"] == 1 and est.ekf.counters["gyro.accepted"] == 1
-    iso = isolate_stuck_wheel(sus[2], sus[3], 0.0, 1e-6 + 2.5e-5, 6.0)
+    assert est.ekf.counters["odom.accepted"] == accepted + 1
+    iso = isolate_stuck_wheel(sus[2], sus[3], 0.0, 1e-6 + 2.5e-5, 6.0, expected=[A8] * 4)
     assert iso is not None and iso[0] == k
+    # a filter that has the robot at rest does not take the zero reading for a fault
+    assert isolate_stuck_wheel(sus[2], sus[3], 0.0, 1e-6 + 2.5e-5, 6.0,
+                               expected=[0.0] * 4) is None
     np.testing.assert_allclose(iso[1], [0.0, 0.03 * A8, 0.0], atol=1e-15)
     assert iso[1][1] == pytest.approx(0.1142, abs=1e-4)
     assert iso[2][0][0] == pytest.approx(2.42e-5, rel=0.01)
@@ -385,6 +404,24 @@ def test_stuck_wheel_not_isolated_without_clear_evidence() -> None:
         assert est.counters["encoders.inconsistent"] == 1, counts
         assert est.counters["encoders.isolated"] == 0, counts
         assert est.ekf.counters["odom.accepted"] == 0, counts
+
+
+def test_wheel_at_rest_is_not_blamed_for_its_partners_fault() -> None:
+    """Review finding: wheels 2 and 3 at rest (true speeds (b, 0, 0, b), b = 16 counts /
+    10 ms = 7.6 rad/s: n . w = 0; yaw rate c (b + b) = 2cb = 0.60 rad/s, the gyro's), then
+    wheel 1's encoder reads twice its speed: (2b, 0, 0, b). r = 2b - b = b = 7.6 rad/s (beyond
+    6 sigma_r ~ 2.9), odometry yaw rate 3cb against the gyro's 2cb: d = cb = c r (0.30 rad/s,
+    beyond the gate): pair {1, 3}, of which wheel 3 reads 0, so the readings alone would
+    isolate wheel 3 and fuse a diagonal error. The filter's velocity has wheel 3 at rest:
+    dropped, not isolated (before: isolated to wheel 3)."""
+    c = 0.0075 / 0.19
+    b = 2 * A8
+    est, ts = _driven(fresh(), [16, 0, 0, 16], 2 * c * b)
+    i = ts // 10_000_000 - 1
+    est.on_encoders(ts, [16 * (i - 1) + 32, 0, 0, 16 * i])
+    est.on_imu(ts, 2 * c * b)
+    assert est.counters["encoders.inconsistent"] == 1
+    assert est.counters["encoders.isolated"] == 0
 
 
 def test_stuck_encoder_closed_loop_with_and_without_the_gate() -> None:

@@ -23,7 +23,7 @@ from mwomr_hil.msgs import keys
 from mwomr_hil.msgs.codec import decode, encode, ns_to_time
 from mwomr_hil.msgs.types import Log, NodeStatus, TrialControl, WheelCommand
 from mwomr_hil.nodes.runtime import (OWNER_FILE, UNIX_PATH_MAX, Node, NodeError, ZenohOptions,
-                                     _boot_id, add_zenoh_arguments, free_tcp_port,
+                                     _owner_identity, add_zenoh_arguments, free_tcp_port,
                                      loopback_mesh, sweep_socket_dirs, unix_endpoint,
                                      unix_socket_dir)
 from mwomr_hil.nodes.trials import load_trials, trial_digest
@@ -140,20 +140,24 @@ def test_unix_socket_endpoints_and_their_directory() -> None:
 def test_socket_dirs_of_dead_owners_are_swept_and_no_others(tmp_path: Path) -> None:
     # a manager killed with SIGKILL leaves its directory: the next one removes it, but never a
     # directory whose owner runs, has no owner file, or belongs to another host / boot
-    import socket
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()  # its PID names no process now (reuse within this test is not expected)
-    me = f"{socket.gethostname()} {{pid}} {_boot_id()}\n"
+    host, _, boot, ns = _owner_identity()
+
+    def owner(pid: int, h: str = host, b: str = boot, n: str = ns) -> str:
+        return f"{h} {pid} {b} {n}\n"
     dirs = {}
-    for name, owner in [("dead", me.format(pid=dead.pid)), ("alive", me.format(pid=os.getpid())),
-                        ("other-host", f"elsewhere {dead.pid} {_boot_id()}\n"),
-                        ("other-boot", f"{socket.gethostname()} {dead.pid} x\n"),
-                        ("no-owner", None), ("garbled", "not an owner line\n")]:
+    for name, text in [("dead", owner(dead.pid)), ("alive", owner(os.getpid())),
+                       ("other-host", owner(dead.pid, h="elsewhere")),
+                       ("other-boot", owner(dead.pid, b="x")),
+                       ("other-pid-namespace", owner(dead.pid, n="pid:[1]")),
+                       ("old-format", f"{host} {dead.pid} {boot}\n"),
+                       ("no-owner", None), ("garbled", "not an owner line\n")]:
         d = tmp_path / f"mwomr-zenoh-{name}"
         d.mkdir()
         (d / "twin.sock").touch()
-        if owner is not None:
-            (d / OWNER_FILE).write_text(owner)
+        if text is not None:
+            (d / OWNER_FILE).write_text(text)
         dirs[name] = d
     (tmp_path / "mwomr-zenoh-file").write_text("a file, not a directory")
     assert sweep_socket_dirs(str(tmp_path)) == [str(dirs["dead"])]
@@ -161,7 +165,7 @@ def test_socket_dirs_of_dead_owners_are_swept_and_no_others(tmp_path: Path) -> N
         [f"mwomr-zenoh-{n}" for n in dirs if n != "dead"] + ["mwomr-zenoh-file"])
     # unix_socket_dir writes its own owner file, which names this process
     with unix_socket_dir() as d:
-        assert (Path(d) / OWNER_FILE).read_text() == me.format(pid=os.getpid())
+        assert (Path(d) / OWNER_FILE).read_text() == owner(os.getpid())
         assert d not in sweep_socket_dirs(os.path.dirname(d)) and os.path.isdir(d)
 
 

@@ -164,6 +164,40 @@ def test_lost_gyro_sample_holds_the_rate() -> None:
     assert est.counters["imu.held"] == 1
 
 
+@pytest.mark.parametrize("imu_hz", [100.0, 200.0, 250.0])
+def test_imu_faster_than_the_control_rate_is_read_once_a_step(imu_hz: float) -> None:
+    # review finding: the twin reads its sensors at control steps, so a 200 Hz IMU gives one
+    # reading per 10 ms, the mean rate over those 10 ms; taken for a 5 ms period, every
+    # interval looked like a lost sample (half of it at the old rate: 0.57 deg off on
+    # theta = 0.5 sin 2t). With the control period known the heading is exact (the mean
+    # rates integrate to the true theta: 1e-12 rad) and nothing is held.
+    est = OdometryEstimator(PAPER, {}, imu_rate_hz=imu_hz, control_period_ns=T_NS)
+    th = [0.5 * math.sin(2.0 * k * 0.01) for k in range(301)]
+    z = (0, 0, 0, 0)
+    for k in range(301):
+        est.update(enc(k, z))  # type: ignore[arg-type]
+        g = (th[k] - th[k - 1]) / 0.01 if k else 1.0
+        e = est.update(ImuSample(k * T_NS, g, (0.0, 0.0))) or est.end_of_step(k * T_NS)
+        assert e is not None and e.pose[2] == pytest.approx(th[k], abs=1e-12), k
+    assert est.counters["imu.held"] == 0
+
+
+def test_numpy_integer_stamps_are_stamps() -> None:
+    # review finding: np.int64 stamps (what numpy arithmetic on stamps gives) were all
+    # counted invalid.stamp and the estimate never moved
+    est = OdometryEstimator(PAPER, {})
+    e = None
+    for k in range(3):
+        est.update(WheelSpeedSample(np.int64(k * T_NS), (0.0,) * 4, (10 * k,) * 4))
+        e = est.update(ImuSample(np.int64(k * T_NS), 0.0, (0.0, 0.0))) or e
+    e = est.end_of_step(2 * T_NS) or e
+    assert e is not None and not any(k.endswith("invalid.stamp") for k in est.counters)
+    # 10 counts a step on every wheel: forward R * 10 Q / T (Eq. 1), 0.0476 m over 2 steps
+    assert e.pose[1] == pytest.approx(R * 20 * Q, rel=1e-12) and e.pose[0] == pytest.approx(0.0)
+    assert est.update(WheelSpeedSample(True, (0.0,) * 4, (30,) * 4)) is None  # type: ignore[arg-type]
+    assert est.counters["encoders.invalid.stamp"] == 1
+
+
 def test_bad_samples_are_counted_never_raised() -> None:
     est = OdometryEstimator(PAPER, {})
     assert est.update(WheelSpeedSample(0, (1.0, 2.0, math.nan, 0.0))) is None

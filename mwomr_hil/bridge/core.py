@@ -125,6 +125,10 @@ class BridgeConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"bridge {name} = {v!r}: must be a finite number > 0 [s]")
+        if self.hold_s >= self.deadman_s:
+            raise ValueError(f"bridge hold_s = {self.hold_s!r} must be shorter than deadman_s "
+                             f"= {self.deadman_s!r} [s] (a held command must not outlive the "
+                             "deadman)")
         if self.stamp_mode not in ("host", "mcu"):
             raise ValueError(f"bridge stamp_mode = {self.stamp_mode!r}: 'host' or 'mcu'")
 
@@ -412,16 +416,16 @@ class Bridge:
         if prev is not None and not prev.emitted:
             self.counters["incomplete_samples"] += 1
         counter = int(sig["Counter"])
-        self._sample = _Sample(counter, mcu_ns, stamp)
-        self._last_counter = counter
-        self._stamp_to_counter[stamp] = counter
-        while len(self._stamp_to_counter) > 64:
-            self._stamp_to_counter.popitem(last=False)
-        held = self._held
-        if held is not None and held[1] <= stamp:
-            with self._tx_lock:
-                if self._held is held:
-                    self._release_held("matched" if held[1] == stamp else "unmatched")
+        with self._tx_lock:  # one step with command()'s _ahead / hold: no command is held
+            # for a sample that came in between the two
+            self._sample = _Sample(counter, mcu_ns, stamp)
+            self._last_counter = counter
+            self._stamp_to_counter[stamp] = counter
+            while len(self._stamp_to_counter) > 64:
+                self._stamp_to_counter.popitem(last=False)
+            held = self._held
+            if held is not None and held[1] <= stamp:
+                self._release_held("matched" if held[1] == stamp else "unmatched")
         return []
 
     def _current(self, counter: int) -> _Sample | None:
@@ -539,6 +543,9 @@ class Bridge:
             if not self.link_up:
                 return
             self.link_up = False
+            if self._held is not None:  # never sent after the outage (it would be stale)
+                self._held = None
+                self.counters["held_dropped"] += 1
             self.counters["link_failures"] += 1
             self.last_error = f"link: {exc}"
             self._reopen_at = self.mono_ns() + int(self._backoff_s * 1e9)

@@ -41,6 +41,39 @@ def _sgn(x: float) -> float:
     return 1.0 if x > 0.0 else -1.0 if x < 0.0 else 0.0 if x == 0.0 else x
 
 
+def _recip(v: float) -> float:
+    return math.inf if v == 0.0 else 1.0 / v
+
+
+#: exponents for which numpy's ``array ** scalar`` (what the array code wrote) calls another
+#: ufunc -- square, sqrt, reciprocal -- whose floats differ from ``np.power``'s in the last
+#: bit in ~5 % of cases (measured, numpy 2.4); in Python floats these are exact the same way
+_FAST_POW = {2.0: lambda v: v * v, 0.5: math.sqrt, -1.0: _recip}
+
+
+def _fast_indices(exps: Any) -> tuple[tuple[int, Any], ...]:
+    """(index, function) of the exponents :data:`_FAST_POW` covers."""
+    return tuple((i, _FAST_POW[float(e)]) for i, e in enumerate(exps) if float(e) in _FAST_POW)
+
+
+def _powers(bases: list[float], exps: np.ndarray,
+            fast: tuple[tuple[int, Any], ...]) -> list[float]:
+    """``bases ** exps`` element by element, with the floats ``array ** scalar`` gives:
+    one ``np.power`` call, then the exponents of ``fast`` (:func:`_fast_indices`) redone."""
+    pw = np.power(bases, exps).tolist()
+    for i, f in fast:
+        pw[i] = f(bases[i])
+    return pw
+
+
+def _power(bases: list[float], e: float) -> list[float]:
+    """``np.asarray(bases) ** e`` (a scalar exponent) as a list, the same floats."""
+    f = _FAST_POW.get(float(e))
+    if f is not None:
+        return [f(b) for b in bases]
+    return np.power(bases, e).tolist()
+
+
 class SlidingModeController(Controller):
     """Shared machinery: errors, equivalent control through g+, switching term through h+.
 
@@ -169,7 +202,7 @@ def _lz(x: list[float], y: list[float], r: float, delta: list[float]) -> list[fl
     """:func:`sig_lz` on floats: ``y = sig(x)^r`` (given), replaced by the chord
     ``x delta^(r-1)`` where |x| < delta."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        d = np.power(delta, r - 1.0).tolist()
+        d = _power(delta, r - 1.0)
     return [x[i] * (d[i] if delta[i] > 0 else 0.0) if abs(x[i]) < delta[i] else y[i]
             for i in range(3)]
 
@@ -192,12 +225,13 @@ class NTSMC(SlidingModeController):
         self._b = self._beta.tolist()
         self._mcoef = (-self._coef).tolist()
         self._exps = np.array([self._pq] * 3 + [2.0 - self._pq] * 3)
+        self._fast = _fast_indices(self._exps)
         self._delta = ((self._coef * self.Ts) ** self._lz_exp).tolist() if self._lz else None
 
     def surface(self, e: list[float], ed: list[float]) -> tuple[list[float], list[float]]:
         g = [_sgn(ed[0]), _sgn(ed[1]), _sgn(ed[2])]
         a = [abs(ed[0]), abs(ed[1]), abs(ed[2])]
-        pw = np.power(a + a, self._exps).tolist()  # |ed|^(p/q), |ed|^(2-p/q)
+        pw = _powers(a + a, self._exps, self._fast)  # |ed|^(p/q), |ed|^(2-p/q)
         b, mc = self._b, self._mcoef
         s = [e[i] + pw[i] * g[i] / b[i] for i in range(3)]
         y = [pw[3] * g[0], pw[4] * g[1], pw[5] * g[2]]
@@ -228,6 +262,7 @@ class NFTSMC(SlidingModeController):
         self._cql = self._cq.tolist()
         self._mcq = (-self._cq).tolist()
         self._exps = np.array([ab] * 3 + [pq] * 3 + [ab - 1.0] * 3 + [2.0 - pq] * 3)
+        self._fast = _fast_indices(self._exps)
 
     def surface(self, e: list[float], ed: list[float]) -> tuple[list[float], list[float]]:
         """Eq. (23) ``s = e + alpha sig(e)^(a/b) + beta sig(edot)^(p/q)`` and the nonsingular
@@ -237,7 +272,7 @@ class NFTSMC(SlidingModeController):
         ae = [abs(e0), abs(e1), abs(e2)]
         ad = [abs(d0), abs(d1), abs(d2)]
         # |e|^(a/b), |ed|^(p/q), |e|^(a/b-1), |ed|^(2-p/q)
-        pw = np.power(ae + ad + ae + ad, self._exps).tolist()
+        pw = _powers(ae + ad + ae + ad, self._exps, self._fast)
         al, alab, b, mcq = self._al, self._alab, self._b, self._mcq
         ge = (_sgn(e0), _sgn(e1), _sgn(e2))
         gd = (_sgn(d0), _sgn(d1), _sgn(d2))
@@ -246,8 +281,8 @@ class NFTSMC(SlidingModeController):
         y = [pw[9] * gd[0], pw[10] * gd[1], pw[11] * gd[2]]
         if self._lz:
             cq, ts = self._cql, self.Ts
-            delta = np.power([cq[0] * one_n[0] * ts, cq[1] * one_n[1] * ts,
-                              cq[2] * one_n[2] * ts], self._lz_exp).tolist()
+            delta = _power([cq[0] * one_n[0] * ts, cq[1] * one_n[1] * ts,
+                            cq[2] * one_n[2] * ts], self._lz_exp)
             y = _lz(ed, y, 2.0 - self._pq, delta)
         return s, [mcq[0] * one_n[0] * y[0], mcq[1] * one_n[1] * y[1],
                    mcq[2] * one_n[2] * y[2]]

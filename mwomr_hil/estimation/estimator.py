@@ -54,6 +54,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from ..model.kinematics import global_to_wheel
 from ..model.params import PAPER, RobotParams
 from ..plant.sensors import (RoomMap, SensorConfigError, _as_mapping, _dataclass_from,
                              _unknown_keys)
@@ -112,14 +113,16 @@ def three_wheel_odometry(w: Sequence[float], var: Sequence[float], k: int,
 
 
 def isolate_stuck_wheel(w: Sequence[float], var: Sequence[float], rate: float,
-                        var_rate: float, gate: float, robot: RobotParams = PAPER
+                        var_rate: float, gate: float, robot: RobotParams = PAPER, *,
+                        expected: Sequence[float]
                         ) -> tuple[int, list[float], list[list[float]]] | None:
     """Which wheel of a sample judged faulty (both residuals beyond the gate, see
     OdomFusion.consistency_gate) is a stuck encoder, and the odometry of the other three:
     ``(k, z, R)`` (k 0-based), or None when the evidence does not name one wheel.
 
     ``w``/``var``: the four wheel speeds [rad/s] and their variances; ``rate``/``var_rate``:
-    the gyro's yaw rate minus the bias estimate and its variance; ``gate`` [sigma].
+    the gyro's yaw rate minus the bias estimate and its variance; ``gate`` [sigma];
+    ``expected``: the wheel speeds the filter's velocity implies (Eq. 16 of its prior).
 
     **What the two residuals can tell.** Let the measured speeds be ``m = w + f e_k``, a
     fault f on wheel k alone (e_k the unit vector; true speeds w). With
@@ -143,10 +146,13 @@ def isolate_stuck_wheel(w: Sequence[float], var: Sequence[float], rate: float,
     space nor the gyro sees (likewise ``e_2 + e_4``: ``(R/4) (2, 2, 0) f``).
 
     **The third piece of evidence.** A stuck encoder reads no counts: speed exactly 0. Of the
-    named pair, the wheel that reads 0 while its partner does not is taken as stuck (the
-    other hypothesis needs the partner's encoder to read wrong counts while the zero-reading
-    wheel happens to be at rest). The decision, which wants every piece clear, else None
-    (the sample is dropped as before):
+    named pair, the wheel that reads 0 while its partner does not is the candidate. The
+    other hypothesis -- the zero-reading wheel really at rest (a diagonal move, a turn about
+    a wheel) and its partner's encoder reading wrong counts -- gives the same four readings
+    and the same residuals, so the readings alone cannot reject it: the filter's prior
+    decides, the candidate must be clearly turning by the filter's velocity, and at the speed
+    the other three imply. The decision, which wants every piece clear, else None (the
+    sample is dropped as before):
 
     1. for each wheel k, the three-wheel odometry without it (:func:`three_wheel_odometry`)
        and its yaw rate against the gyro, ``d_k = d - c (t_k / n_k) r`` (the same for both
@@ -155,7 +161,10 @@ def isolate_stuck_wheel(w: Sequence[float], var: Sequence[float], rate: float,
        fits that wheel within the noise;
     2. the wheels that fit are of one pair (a fault on two wheels, or a residual pair too
        small to tell, fits neither or both);
-    3. exactly one wheel of that pair reads 0, and it fits.
+    3. exactly one wheel of that pair reads 0, and it fits;
+    4. the filter expects that wheel to turn, ``|expected_k| > gate sigma_k``, and at the
+       speed the other three imply, ``|w_k' - expected_k| <= gate sigma'`` (``sigma'^2``: the
+       other three wheels' variances plus wheel k's), where ``w_k' = w_k - (n . w) / n_k``.
     """
     fits = []
     for k in range(4):
@@ -170,8 +179,16 @@ def isolate_stuck_wheel(w: Sequence[float], var: Sequence[float], rate: float,
     zero = [k for k in (p, p + 2) if w[k] == 0.0]
     if len(zero) != 1:
         return None
+    k0 = zero[0]
+    e = float(expected[k0])
+    if e * e <= gate * gate * var[k0]:
+        return None  # the filter has the wheel (nearly) at rest: a wheel at rest reads 0
+    r = w[0] + w[1] - w[2] - w[3]
+    wk = w[k0] - r / WHEEL_NULL[k0]
+    if (wk - e) ** 2 > gate * gate * sum(var):
+        return None  # the others say another speed than the filter does
     for k, z, R in fits:
-        if k == zero[0]:
+        if k == k0:
             return k, z, R
     return None
 
@@ -562,7 +579,11 @@ class EkfEstimator:
                 return odom
             self.counters["encoders.inconsistent"] += 1
             if cfg.isolate_stuck_wheel:
-                iso = isolate_stuck_wheel(sus[2], sus[3], rate, var_rate, g, self.robot)
+                x = self.ekf.x  # the filter's prior: which wheels should be turning (Eq. 16)
+                expected = global_to_wheel(np.array([x[3], x[4], x[5]]), float(x[2]),
+                                           self.robot).tolist()
+                iso = isolate_stuck_wheel(sus[2], sus[3], rate, var_rate, g, self.robot,
+                                          expected=expected)
                 if iso is not None:
                     k, z, R = iso
                     self.counters["encoders.isolated"] += 1

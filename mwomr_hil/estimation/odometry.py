@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import numbers
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -119,6 +120,14 @@ class OdometryEstimate(NamedTuple):
     covariance: None = None  # unknown
 
 
+def _stamp(t: Any) -> int | None:
+    """A sample's stamp as an int [ns] (Python or numpy integer), or None (not an integer:
+    a float, a bool, None)."""
+    if isinstance(t, bool) or not isinstance(t, numbers.Integral):
+        return None
+    return int(t)
+
+
 class OdometryEstimator:
     """Dead reckoning (see the module docstring) behind the pluggable estimator interface
     (``reset``, ``update``, ``end_of_step``, ``describe``).
@@ -130,13 +139,17 @@ class OdometryEstimator:
     initial_pose : the start if ``config`` has no ``initial_pose`` (default: the origin)
     counts_per_rev : the encoders' counts per revolution if ``config`` does not say (1320)
     imu_rate_hz : the IMU's sample rate [Hz]: a gyro reading covers one period
+    control_period_ns : the control period, when the sensors are read once per control step
+        (the twin): an IMU faster than the control rate is then read once per step, its
+        reading the mean over the step, and a slower one every whole number of steps
     """
 
     name = "odometry"
 
     def __init__(self, robot: RobotParams = PAPER, config: Mapping[str, Any] | None = None,
                  initial_pose: Any = None, counts_per_rev: int | None = None,
-                 imu_rate_hz: float = ImuConfig().rate_hz) -> None:
+                 imu_rate_hz: float = ImuConfig().rate_hz,
+                 control_period_ns: int | None = None) -> None:
         self.robot = robot
         self.config = dict(config or {})
         self.cfg = OdometryConfig.from_config(self.config)
@@ -146,7 +159,12 @@ class OdometryEstimator:
         cpr = self.cfg.counts_per_rev or counts_per_rev or EncoderConfig().counts_per_rev
         self.counts_per_rev = int(cpr)
         self._q = 2.0 * math.pi / self.counts_per_rev  # [rad/count]
-        self._imu_period_ns = max(int(round(1e9 / float(imu_rate_hz))), 1)
+        period = max(int(round(1e9 / float(imu_rate_hz))), 1)
+        if control_period_ns:  # read at control steps: the spacing of its readings
+            period = -(-period // control_period_ns) * control_period_ns
+        self._imu_period_ns = period
+        #: [ns] a reading later than a period plus this has samples lost before it
+        self._imu_slack_ns = (control_period_ns or period) // 2
         self._gyro = self.cfg.heading == "gyro"
         #: the samples an early estimate needs: 1 wheel encoders, 2 IMU (heading: gyro)
         self._steps = StepSamples(3 if self._gyro else 1)
@@ -164,7 +182,8 @@ class OdometryEstimator:
         imu = dict(sensors.get("imu") or {})
         return cls(trial.robot, trial.estimator, trial.trajectory.sample(0.0).p,
                    int(enc.get("counts_per_rev", EncoderConfig().counts_per_rev)),
-                   float(imu.get("rate_hz", ImuConfig().rate_hz)))
+                   float(imu.get("rate_hz", ImuConfig().rate_hz)),
+                   int(trial.control_period_ns))
 
     # ---------------------------------------------------------------- lifecycle
     def reset(self) -> None:
@@ -227,7 +246,8 @@ class OdometryEstimator:
         """Validate an encoder sample and keep its interval's body velocity for the
         integration (done at the estimate, once the heading at ``t`` is known)."""
         self.counters["encoders.received"] += 1
-        if type(t) is not int:
+        t = _stamp(t)
+        if t is None:
             return self._bad("encoders", "stamp")
         last = self._enc_t
         if (last is not None and t <= last) or t < self._t_c:
@@ -255,7 +275,8 @@ class OdometryEstimator:
     def _on_imu(self, t: Any, gyro_z: Any) -> bool:
         """Extend the heading track with a gyro reading (the mean rate over its period)."""
         self.counters["imu.received"] += 1
-        if type(t) is not int:
+        t = _stamp(t)
+        if t is None:
             return self._bad("imu", "stamp")
         try:
             g = float(gyro_z)
@@ -271,7 +292,8 @@ class OdometryEstimator:
             return True
         span = t - self._t_g
         th = self._th_g
-        if span > self._imu_period_ns:  # samples lost: the last rate held over the gap
+        if span > self._imu_period_ns + self._imu_slack_ns:  # samples lost: the last rate
+            # held over the gap
             th += self._rate * ((span - self._imu_period_ns) * 1e-9)
             span = self._imu_period_ns
         self._t_gp, self._th_gp = self._t_g, self._th_g

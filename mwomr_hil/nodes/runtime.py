@@ -729,14 +729,16 @@ OWNER_FILE = "owner"
 
 def _owner_alive(d: str) -> bool | None:
     """Whether the process named by ``d``'s owner file still runs: True, False, or None when
-    that cannot be told (no readable owner file, another host's or namespace's process)."""
-    import socket
+    that cannot be told (no readable owner file, another host's, boot's or PID namespace's
+    process)."""
     try:
-        host, pid_s, boot = open(os.path.join(d, OWNER_FILE), encoding="ascii").read().split()
+        fields = open(os.path.join(d, OWNER_FILE), encoding="ascii").read().split()
+        host, pid_s, boot, ns = fields
         pid = int(pid_s)
     except (OSError, ValueError):
         return None
-    if host != socket.gethostname() or boot != _boot_id():
+    me_host, _, me_boot, me_ns = _owner_identity()
+    if (host, boot, ns) != (me_host, me_boot, me_ns):
         return None
     try:
         os.kill(pid, 0)
@@ -747,11 +749,18 @@ def _owner_alive(d: str) -> bool | None:
     return True
 
 
-def _boot_id() -> str:
+def _owner_identity() -> list[str]:
+    """[host, PID, boot id, PID namespace] of this process, as its owner files say it."""
+    import socket
     try:
-        return open("/proc/sys/kernel/random/boot_id", encoding="ascii").read().strip() or "-"
+        boot = open("/proc/sys/kernel/random/boot_id", encoding="ascii").read().strip() or "-"
     except OSError:
-        return "-"
+        boot = "-"
+    try:  # containers share the boot id: a PID of another namespace says nothing here
+        ns = os.readlink("/proc/self/ns/pid")
+    except OSError:
+        ns = "-"
+    return [socket.gethostname(), str(os.getpid()), boot, ns]
 
 
 def sweep_socket_dirs(parent: str, prefix: str = "mwomr-zenoh-") -> list[str]:
@@ -760,7 +769,7 @@ def sweep_socket_dirs(parent: str, prefix: str = "mwomr-zenoh-") -> list[str]:
 
     Only directories of this user, with an owner file naming a process of this host and boot
     that no longer exists, are touched: one without an owner file, or whose owner runs, or
-    that another host (a shared /tmp) or another PID namespace wrote, is left alone."""
+    that another host (a shared /tmp), boot or PID namespace wrote, is left alone."""
     import shutil
     removed: list[str] = []
     try:
@@ -789,10 +798,9 @@ def unix_socket_dir(prefix: str = "mwomr-zenoh-") -> Iterator[str]:
 
     In the system's temporary directory, or ``/tmp`` when that path is too long for a socket
     path (:data:`UNIX_PATH_MAX`). The directory holds an :data:`OWNER_FILE` (host, PID, boot
-    id): a process killed with SIGKILL cannot remove its directory, so each new one first
+    id, PID namespace): a process killed with SIGKILL cannot remove its directory, so each new one first
     sweeps the directories left by owners that are gone (:func:`sweep_socket_dirs`)."""
     import shutil
-    import socket
     import tempfile
     d = tempfile.mkdtemp(prefix=prefix)
     if len(os.fsencode(d)) > UNIX_PATH_MAX - 32 and os.path.isdir("/tmp"):
@@ -800,7 +808,7 @@ def unix_socket_dir(prefix: str = "mwomr-zenoh-") -> Iterator[str]:
         d = tempfile.mkdtemp(prefix=prefix, dir="/tmp")
     try:
         with open(os.path.join(d, OWNER_FILE), "w", encoding="ascii") as f:
-            f.write(f"{socket.gethostname()} {os.getpid()} {_boot_id()}\n")
+            f.write(" ".join(_owner_identity()) + "\n")
         sweep_socket_dirs(os.path.dirname(d), prefix)
         yield d
     finally:
