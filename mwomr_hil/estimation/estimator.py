@@ -35,7 +35,9 @@ which components it fuses, gives its noise, and has its own Mahalanobis gate. YA
       gyro:  {enabled: true, sigma: 0.001, gate_probability: 0.99999,
               delay_s: null}      # null: half the IMU sample period (plant.sensors.imu)
       lidar: {enabled: true, fuse: [x, y, theta], sigma: [], gate_probability: 0.9999,
-              beams: 0, localizer: {max_rms: 0.03, ...}}
+              beams: 0, deskew: true,
+              scan_period_s: null,  # null: the trial's lidar (rotating: 1/rate_hz, else 0)
+              localizer: {max_rms: 0.03, ...}}
       map:   {...}                # default: the twin's map (plant.sensors.map)
 
 Invalid input never raises: it is dropped and counted in :attr:`EkfEstimator.counters`
@@ -269,9 +271,21 @@ class LidarFusion:
     #: a LaserScan message carries none)
     range_min: float = 0.15
     range_max: float = 12.0
+    #: de-skew a rotating scan (beam i of B taken (B-1-i)/B * scan_period_s before the
+    #: stamp, the last beam's time) into the stamp's body frame with the filter's mean
+    #: velocity over the revolution, constant velocity and yaw rate (see
+    #: :meth:`EkfEstimator.on_scan`). Nothing changes for an instantaneous scan (period 0)
+    deskew: bool = True
+    #: [s] time of one revolution; None: the trial's lidar, ``1 / rate_hz`` when
+    #: ``plant.sensors.lidar.scan_time`` is ``rotating``, 0 (instantaneous) otherwise
+    scan_period_s: float | None = None
 
     def validate(self, where: str) -> list[str]:
         e = _check_fuse(tuple(str(f) for f in self.fuse), POSE_ROWS, where)
+        if self.scan_period_s is not None and not (math.isfinite(self.scan_period_s)
+                                                   and 0.0 <= self.scan_period_s < 10.0):
+            e.append(f"{where}.scan_period_s: must be null (the trial's lidar) or a number of "
+                     "seconds in [0, 10) (0: instantaneous scans)")
         if not (0 <= self.range_min < self.range_max):
             e.append(f"{where}.range_min/range_max: need 0 <= range_min < range_max [m]")
         if self.sigma and (len(self.sigma) != 3 or any(s <= 0 for s in self.sigma)):
@@ -369,12 +383,16 @@ class EkfEstimator:
     robot : nominal geometry (R, L, W) for Eq. (1)
     room : the known map (default ``config.room``, else the default room)
     imu_rate_hz : the IMU's sample rate [Hz], for the default gyro delay (half a period)
+    scan_period_s : the lidar's revolution time [s] when its beams are taken over the
+        revolution (``plant.sensors.lidar.scan_time: rotating``), 0 for instantaneous scans;
+        ``estimator.lidar.scan_period_s`` overrides it
     """
 
     name = "ekf"
 
     def __init__(self, config: EstimatorConfig | None = None, robot: RobotParams = PAPER,
-                 room: RoomMap | None = None, imu_rate_hz: float = 100.0) -> None:
+                 room: RoomMap | None = None, imu_rate_hz: float = 100.0,
+                 scan_period_s: float = 0.0) -> None:
         self.cfg = config if config is not None else EstimatorConfig()
         self.robot = robot
         self.room = room if room is not None else (
@@ -405,6 +423,10 @@ class EkfEstimator:
         #: [ns] how far apart a gyro sample may be to check an odometry sample: one IMU
         #: period (the gyro is the period's mean rate)
         self._gyro_tol_ns = max(2 * self.gyro_delay_ns, 1)
+        sp = self.cfg.lidar.scan_period_s
+        #: [s] the revolution a scan's beams span, 0: instantaneous or no de-skew
+        self.scan_period_s = float(scan_period_s if sp is None else sp) \
+            if self.cfg.lidar.deskew else 0.0
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any] | None, robot: RobotParams = PAPER,
@@ -703,7 +725,8 @@ class EkfEstimator:
         c = self.cfg.lidar
         view = _ScanView(r, a0, da, max(rmin, c.range_min), min(rmax, c.range_max),
                          float(scan.mount_yaw), (mx, my))
-        fit = self.localizer.fit(view, prior[0])
+        sweep = self._sweep(t_ns, prior[0], r.shape[0]) if self.scan_period_s > 0.0 else None
+        fit = self.localizer.fit(view, prior[0], sweep)
         self.last_fit = fit
         self.counters[f"{src}.beams_invalid"] += fit.n_invalid - nonfinite
         if not fit.ok:
@@ -716,6 +739,28 @@ class EkfEstimator:
         res: UpdateResult = self.ekf.update_pose(t_ns, fit.pose, cov, c.fuse,
                                                  c.gate_probability, "pose")
         return res.accepted
+
+    def _sweep(self, t_ns: int, pose: np.ndarray, n: int) -> tuple[float, float, float, float]:
+        """The de-skew of a rotating scan stamped ``t_ns`` (its last beam) with ``n`` beams:
+        ``(vx_b, vy_b, omega, period_s)`` for :func:`scan_to_body_points`. The velocity is
+        the filter's mean over the beams, ``(pose(t_ns) - pose(t_0)) / (t_ns - t_0)`` with
+        ``t_0 = t_ns - (n-1)/n T`` the first beam's time (the chord of the filter's own
+        odometry-driven trajectory: its error is ``|a| dt (T - dt) / 2``, a quarter of the
+        ``|a| T^2 / 2`` of the velocity at the stamp), rotated into the body frame at the
+        stamp; the velocity at the stamp when ``t_0`` is older than the filter's history."""
+        period = self.scan_period_s
+        span_ns = int(round(period * 1e9 * (n - 1) / n))
+        first = self.ekf.pose_at(t_ns - span_ns) if span_ns > 0 else None
+        if first is not None:
+            f = 1e9 / span_ns
+            p0 = first[0]
+            vx, vy, w = ((pose[0] - p0[0]) * f, (pose[1] - p0[1]) * f, (pose[2] - p0[2]) * f)
+        else:
+            v = self.ekf.estimate(t_ns).velocity
+            vx, vy, w = float(v[0]), float(v[1]), float(v[2])
+        ct, st = math.cos(float(pose[2])), math.sin(float(pose[2]))
+        self.counters["lidar.deskewed"] += 1
+        return (ct * vx + st * vy, -st * vx + ct * vy, float(w), period)
 
     # ---------------------------------------------------------------- output
     def estimate(self, t_ns: int) -> Estimate:

@@ -206,12 +206,21 @@ def _beam_trig(n: int, angle_min: float, angle_increment: float, mount_yaw: floa
 
 
 def scan_to_body_points(scan: ScanLike, trig: dict[tuple, tuple[np.ndarray, np.ndarray]]
-                        | None = None) -> tuple[np.ndarray, int]:
+                        | None = None, sweep: Sequence[float] | None = None
+                        ) -> tuple[np.ndarray, int]:
     """Valid beams of ``scan`` as points in the body frame (N, 2) [m], and the number of
     invalid beams (non-finite, or outside ``[range_min, range_max]``; 0 is RPLIDAR's
     'no return'). ``trig``: a cache of the beams' cos/sin per scan geometry (a lidar's
     geometry does not change; the trigonometry is a third of this function's cost): the
-    same floats as computing them for the valid beams only (an elementwise ufunc)."""
+    same floats as computing them for the valid beams only (an elementwise ufunc).
+
+    ``sweep = (vx, vy, omega, period_s)`` de-skews a rotating scan (beam i of B taken at
+    ``dt_i = -(B - 1 - i) / B * period_s`` before the stamp, the last beam's time): with the
+    body velocity ``v = (vx, vy)`` [m/s] in the body frame at the stamp and the yaw rate
+    ``omega`` [rad/s], constant over the revolution, the robot at beam i was at
+    ``v dt_i`` turned by ``omega dt_i`` (for a constant global velocity ``V``,
+    ``v = Rot(-theta) V``), so the beam's point in the stamp's body frame is
+    ``v dt_i + Rot(omega dt_i) b_i``. None (or period 0): as taken."""
     r = np.asarray(scan.ranges, dtype=float).reshape(-1)
     n = r.shape[0]
     key = (n, float(scan.angle_min), float(scan.angle_increment), float(scan.mount_yaw))
@@ -229,6 +238,14 @@ def scan_to_body_points(scan: ScanLike, trig: dict[tuple, tuple[np.ndarray, np.n
     pts = np.empty((r.shape[0], 2))
     pts[:, 0] = mx + r * cs[0][ok]
     pts[:, 1] = my + r * cs[1][ok]
+    if sweep is not None and sweep[3] > 0.0:
+        vx, vy, w, period = (float(v) for v in sweep)
+        dt = (np.flatnonzero(ok) - (n - 1)) * (period / n)  # [s] beam time - stamp
+        a = w * dt
+        ca, sa = np.cos(a), np.sin(a)
+        bx, by = pts[:, 0].copy(), pts[:, 1]
+        pts[:, 0] = ca * bx - sa * by + vx * dt
+        pts[:, 1] = sa * bx + ca * by + vy * dt
     return pts, n - int(np.count_nonzero(ok))
 
 
@@ -283,9 +300,11 @@ class LidarLocalizer:
             self._rows = np.arange(n)
         return j, np.sqrt(wx.take(j * n + self._rows))
 
-    def fit(self, scan: ScanLike, prior: Sequence[float]) -> ScanFit:
-        """Fit ``scan`` starting from ``prior`` = [x, y, theta] [m, m, rad]."""
-        pts, n_invalid = scan_to_body_points(scan, self._trig)
+    def fit(self, scan: ScanLike, prior: Sequence[float],
+            sweep: Sequence[float] | None = None) -> ScanFit:
+        """Fit ``scan`` starting from ``prior`` = [x, y, theta] [m, m, rad]; ``sweep``: the
+        de-skew of a rotating scan (:func:`scan_to_body_points`)."""
+        pts, n_invalid = scan_to_body_points(scan, self._trig, sweep)
         return self.fit_points(pts, prior, n_invalid)
 
     def fit_points(self, pts: np.ndarray, prior: Sequence[float], n_invalid: int = 0) -> ScanFit:

@@ -41,7 +41,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ..model.params import PAPER, RobotParams
-from ..plant.sensors import ImuConfig
+from ..plant.sensors import ImuConfig, LidarConfig
 from .estimator import EkfEstimator, EstimatorConfig
 
 __all__ = ["EkfPluginEstimate", "EkfPlugin", "DEFAULT_ESTIMATOR", "estimator_type"]
@@ -78,19 +78,23 @@ class EkfPlugin:
     initial_pose : where the filter starts if ``config`` has no ``initial_pose``
     default_map : the twin's ``plant.sensors.map`` (the estimator's map unless it has its own)
     imu_rate_hz : the IMU's sample rate [Hz] (the gyro's default delay is half a period)
+    scan_period_s : [s] the revolution a rotating scan's beams span (0: instantaneous), for
+        the de-skew (``from_trial``: ``1 / rate_hz`` if ``plant.sensors.lidar.scan_time`` is
+        ``rotating``)
     """
 
     name = "ekf"
 
     def __init__(self, robot: RobotParams = PAPER, config: Mapping[str, Any] | None = None,
                  initial_pose: Any = None, default_map: Mapping[str, Any] | None = None,
-                 imu_rate_hz: float = 100.0) -> None:
+                 imu_rate_hz: float = 100.0, scan_period_s: float = 0.0) -> None:
         self.robot = robot
         self.config = dict(config or {})
         self.cfg = EstimatorConfig.from_config(self.config, default_map=default_map)
         pose0 = self.cfg.initial_pose if self.cfg.initial_pose is not None else initial_pose
         self.initial_pose = np.zeros(3) if pose0 is None else np.asarray(pose0, dtype=float)
-        self.est = EkfEstimator(self.cfg, robot, imu_rate_hz=imu_rate_hz)
+        self.est = EkfEstimator(self.cfg, robot, imu_rate_hz=imu_rate_hz,
+                                scan_period_s=scan_period_s)
         self.n_pose_sensor_ignored = 0
         self._scans: list[Any] = []  # scans waiting for after_step
         self._step_t: int | None = None  # stamp of the last end_of_step
@@ -107,8 +111,12 @@ class EkfPlugin:
         robot; an off-path start is then something the lidar has to find)."""
         sensors = dict(getattr(trial.plant, "sensors", None) or {})
         imu = dict(sensors.get("imu") or {})
+        lidar = dict(sensors.get("lidar") or {})
+        period = 0.0  # the revolution a rotating scan's beams span (the de-skew's)
+        if lidar.get("scan_time", LidarConfig().scan_time) == "rotating":
+            period = 1.0 / float(lidar.get("rate_hz", LidarConfig().rate_hz))
         return cls(trial.robot, trial.estimator, trial.trajectory.sample(0.0).p,
-                   sensors.get("map"), float(imu.get("rate_hz", ImuConfig().rate_hz)))
+                   sensors.get("map"), float(imu.get("rate_hz", ImuConfig().rate_hz)), period)
 
     def reset(self) -> None:
         self.est.reset(0, self.initial_pose)

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import difflib
 import math
+from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -54,7 +55,7 @@ from ..model.params import PAPER, RobotParams
 __all__ = [
     "SensorConfigError", "RoomMap", "raycast", "EncoderConfig", "ImuConfig", "LidarConfig",
     "EncoderSample", "ImuSample", "LidarScan", "WheelEncoders", "Imu", "Lidar", "SensorSuite",
-    "DEG",
+    "DEG", "SCAN_TIMES",
 ]
 
 DEG = math.pi / 180.0
@@ -457,7 +458,9 @@ class LidarScan:
     and last bearings are stored and the increment derived, so the sample and its message
     give the same floats."""
 
-    t_ns: int  # [ns] acquisition time (the whole scan is taken at this instant)
+    #: [ns] acquisition time: the whole scan's (``scan_time: instantaneous``) or the last
+    #: beam's (``rotating``: beam i at t_ns - (N-1-i)/N / rate_hz)
+    t_ns: int
     angle_min: float  # [rad] bearing of ranges[0]
     angle_max: float  # [rad] bearing of ranges[-1]
     ranges: np.ndarray  # (B,) [m]; invalid (dropout, no return) = invalid_range (default 0)
@@ -562,6 +565,12 @@ class LidarConfig:
     #: injected faults, e.g. [{t_s: 10.0, kind: pose_offset, offset: [0.3, 0.0, 0.0]}]: the
     #: first scan at or after t_s is ray-cast from the true pose + offset [m, m, rad]
     faults: tuple = ()
+    #: "instantaneous": every beam from the pose at the scan's stamp; "rotating": beam i of N
+    #: from the pose at ``t_ns - (N - 1 - i) / N / rate_hz`` (a spinning lidar's motion
+    #: distortion; the stamp is the time of the **last** beam, as the RPLIDAR ROS driver
+    #: stamps it), the pose interpolated linearly between the poses of the calls of the last
+    #: scan period
+    scan_time: str = "instantaneous"
 
     def validate(self, where: str) -> list[str]:
         e: list[str] = []
@@ -581,7 +590,16 @@ class LidarConfig:
                f"{where}.zero_axis: {self.zero_axis!r}: choose 'y_b' (forward) or 'x_b' (right)",
                e)
         _check(len(self.mount_xy) == 2, f"{where}.mount_xy: expected [x_b, y_b] [m]", e)
+        _check(self.scan_time in SCAN_TIMES,
+               f"{where}.scan_time: {self.scan_time!r}: choose 'instantaneous' (every beam "
+               "at the stamp) or 'rotating' (beam i at stamp - (N-1-i)/N / rate_hz)", e)
         return e
+
+    @property
+    def scan_period_s(self) -> float:
+        """[s] time of one revolution over which the beams are taken: ``1 / rate_hz`` for a
+        rotating scan, 0 for an instantaneous one (what the estimator de-skews over)."""
+        return 1.0 / self.rate_hz if self.scan_time == "rotating" else 0.0
 
     @property
     def mount_yaw(self) -> float:
@@ -601,6 +619,9 @@ def _check_windows(w: Any, key: str) -> list[str]:
                         f"got {win!r}")
     return errs
 
+
+#: ``LidarConfig.scan_time``
+SCAN_TIMES = ("instantaneous", "rotating")
 
 _FAULT_KINDS = ("pose_offset",)
 
@@ -871,6 +892,14 @@ class Lidar:
     distance plus white noise (sigma = range_sigma + range_sigma_rel * r), quantised; a beam
     with no return within ``range_max``, below ``range_min``, or dropped (probability
     ``dropout_prob``) reads ``invalid_range``.
+
+    ``scan_time: rotating``: beam i of N is taken at ``t_i = t_ns - (N - 1 - i) / N * T``
+    (``T = 1 / rate_hz``, one revolution; the stamp ``t_ns`` is the last beam's time) from
+    the pose at ``t_i``. :meth:`step` keeps the poses it is called with over the last
+    revolution (once per twin step: the control period in lockstep) and interpolates them
+    linearly per beam (x, y and the continuous theta); before the first call the robot is
+    taken at its first pose. With steps of 10 ms the interpolation's error is of order
+    ``|a| dt^2 / 8``, about a micrometre on the lemniscate.
     """
 
     def __init__(self, cfg: LidarConfig, room: RoomMap, rng: np.random.Generator) -> None:
@@ -892,10 +921,47 @@ class Lidar:
         self._fault_i = 0
         self.n_sent = 0
         self.n_faults = 0
+        self.rotating = cfg.scan_time == "rotating"
+        #: (t_ns, x, y, theta) of the calls over the last revolution (rotating scans only)
+        self._hist: deque[tuple[int, float, float, float]] = deque()
+        self._period_ns = self._sched.period_ns
+        n = cfg.beams
+        # [ns] beam i's time relative to the stamp, -(N - 1 - i) / N * T
+        self._beam_dt = (np.arange(n) - (n - 1)) * (self._period_ns / n)
+        if self.rotating:  # an instance attribute: the instantaneous step pays nothing
+            self.step = self._step_rotating  # type: ignore[method-assign]
 
     def reset(self, t0_ns: int) -> None:
         self._sched.reset(t0_ns)
         self._fault_i = 0
+        self._hist.clear()
+
+    def record(self, t_ns: int, pose: Sequence[float]) -> None:
+        """Keep the pose of time ``t_ns`` for the beams of a rotating scan (``step`` does it;
+        the entries older than one revolution, but the last one before it, are dropped)."""
+        h = self._hist
+        t_ns = int(t_ns)
+        if h and t_ns <= h[-1][0]:
+            if t_ns < h[-1][0]:
+                h.clear()  # time went back (a reset without reset()): start over
+            else:
+                h.pop()
+        h.append((t_ns, float(pose[0]), float(pose[1]), float(pose[2])))
+        start = t_ns - self._period_ns
+        while len(h) > 2 and h[1][0] <= start:
+            h.popleft()
+
+    def beam_poses(self, t_ns: int, pose: Sequence[float]) -> np.ndarray:
+        """(N, 3) pose [m, m, rad] of each beam of a rotating scan stamped ``t_ns``: the
+        recorded poses interpolated at the beams' times (``pose`` is the pose at ``t_ns``)."""
+        self.record(t_ns, pose)
+        h = self._hist
+        tb = self._beam_dt + float(t_ns)
+        ht = np.array([e[0] for e in h], dtype=float)
+        out = np.empty((tb.shape[0], 3))
+        for k in range(3):
+            out[:, k] = np.interp(tb, ht, np.array([e[k + 1] for e in h]))
+        return out
 
     def true_ranges(self, pose: Sequence[float]) -> np.ndarray:
         """Noise-free ranges [m] from ``pose`` (inf where no return)."""
@@ -906,16 +972,31 @@ class Lidar:
         return self.room.raycast(origin, th + self.mount_yaw + self.angles,
                                  self.cfg.range_max)
 
+    def _true_ranges_rotating(self, poses: np.ndarray) -> np.ndarray:
+        """Noise-free ranges [m] of a rotating scan, beam i from ``poses[i]`` (N, 3)."""
+        mx, my = self.cfg.mount_xy
+        th = poses[:, 2]
+        ct, st = np.cos(th), np.sin(th)
+        origin = np.empty((th.shape[0], 2))
+        origin[:, 0] = poses[:, 0] + ct * mx - st * my
+        origin[:, 1] = poses[:, 1] + st * mx + ct * my
+        return self.room.raycast(origin, th + self.mount_yaw + self.angles, self.cfg.range_max)
+
     def scan(self, t_ns: int, pose: Sequence[float]) -> LidarScan:
-        """A noisy scan from ``pose`` [m, m, rad] now (no scheduling)."""
+        """A noisy scan from ``pose`` [m, m, rad] now (no scheduling). A rotating scan takes
+        its earlier beams from the poses recorded by :meth:`record` (:meth:`step`)."""
         c = self.cfg
         pose = np.asarray(pose, dtype=float)
+        poses = self.beam_poses(t_ns, pose) if self.rotating else None
         while self._fault_i < len(self._faults) and \
                 self._faults[self._fault_i]["t_s"] * 1e9 <= t_ns:
-            pose = pose + np.asarray(self._faults[self._fault_i]["offset"])
+            off = np.asarray(self._faults[self._fault_i]["offset"])
+            pose = pose + off
+            if poses is not None:
+                poses += off
             self._fault_i += 1
             self.n_faults += 1
-        r = self.true_ranges(pose)
+        r = self.true_ranges(pose) if poses is None else self._true_ranges_rotating(poses)
         n = r.shape[0]
         valid = np.isfinite(r)
         valid &= r >= c.range_min
@@ -944,6 +1025,13 @@ class Lidar:
 
     def step(self, t_ns: int, pose: Sequence[float]) -> LidarScan | None:
         if not self._sched.due(t_ns):
+            return None
+        return self.scan(t_ns, pose)
+
+    def _step_rotating(self, t_ns: int, pose: Sequence[float]) -> LidarScan | None:
+        """:meth:`step` of a rotating scan: every call's pose is kept for the beams."""
+        if not self._sched.due(t_ns):
+            self.record(t_ns, pose)
             return None
         return self.scan(t_ns, pose)
 
