@@ -174,3 +174,41 @@ def test_deskew_recovers_the_instantaneous_accuracy_on_the_lemniscate() -> None:
     assert p_b > 8 * p_a and th_b > 4 * th_a
     # with it, within 5 % (position) and 10 % (heading) of instantaneous scans
     assert p_c < 1.05 * p_a and th_c < 1.10 * th_a
+
+
+# ------------------------------------------------------------------------------- lockstep
+LOCKSTEP_YAML = """\
+name: deskew-nodes
+trajectory: {{type: lemniscate, size_m: 1.0, period_s: 40, heading: {{amplitude: 0.3}},
+             start_offset: [0.01, -0.01, 0.0]}}
+controllers: [bfanftsmc]
+control_rate_hz: 100
+physics_rate_hz: 1000
+duration_s: 2.0
+mode: lockstep
+feedback: estimate
+plant: {{type: twin, seed: 2, sensors: {{lidar: {{scan_time: rotating}}}}}}
+estimator: {{type: ekf}}
+timeouts: {{lockstep_s: 2.0, deadman_s: 0.5, startup_s: 20}}
+robot_id: {robot}
+"""
+
+
+def test_rotating_scans_lockstep_over_zenoh_equal_inprocess(tmp_path: Path) -> None:
+    """The twin node keeps its own pose history and the estimator node de-skews from the
+    trial's lidar config: every series equals the in-process run bit for bit (as
+    tests/test_estimation_nodes.py checks for instantaneous scans)."""
+    from mwomr_hil.experiment.manager import run_experiment_distributed
+    from nodes_support import robot_id
+
+    p = tmp_path / "deskew.yaml"
+    p.write_text(LOCKSTEP_YAML.format(robot=robot_id("deskew")))
+    exp = load_experiment(p)
+    (res,), _ = run_experiment_distributed(exp, tmp_path / "run", progress_bar=False)
+    assert res.faulted is None, res.faulted
+    fb = make_feedback(exp.trials[0])
+    ref = run_trial_inprocess(exp.trials[0], feedback=fb)
+    assert fb.estimator.health()["lidar.deskewed"] == 20  # 2 s of 10 Hz scans, de-skewed
+    for name in ("t", "truth", "ref", "est", "u_cmd", "u", "s", "k_hat", "est_v"):
+        np.testing.assert_array_equal(getattr(res, name), getattr(ref, name), err_msg=name)
+    assert np.any(res.est != res.truth)

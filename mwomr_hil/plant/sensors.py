@@ -32,8 +32,9 @@ units):
   The datasheet gives resolution, not noise: we take a white range noise of 5 mm (one
   sigma) plus 0.2 % of the range, the order of what bench tests of the A1 report.
 
-Simplifications, stated: a lidar scan is taken at one instant (no motion distortion across
-the 0.1 s revolution: at the lemniscate's 0.16 m/s the real scan would smear up to 16 mm);
+Simplifications, stated: by default a lidar scan is taken at one instant (``scan_time:
+instantaneous``; ``rotating`` takes beam i at ``stamp - (N-1-i)/N / rate_hz`` from the pose
+then, the motion distortion of a spinning lidar: up to 22 mm at the lemniscate's 0.22 m/s);
 the wheels do not slip except through the optional per-wheel ``scale_error_sigma``; the
 floor is level (no gravity in the IMU's x, y).
 """
