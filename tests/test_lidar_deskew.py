@@ -177,21 +177,6 @@ def test_deskew_recovers_the_instantaneous_accuracy_on_the_lemniscate() -> None:
 
 
 # ------------------------------------------------------------------------------- lockstep
-LOCKSTEP_YAML = """\
-name: deskew-nodes
-trajectory: {{type: lemniscate, size_m: 1.0, period_s: 40, heading: {{amplitude: 0.3}},
-             start_offset: [0.01, -0.01, 0.0]}}
-controllers: [bfanftsmc]
-control_rate_hz: 100
-physics_rate_hz: 1000
-duration_s: 2.0
-mode: lockstep
-feedback: estimate
-plant: {{type: twin, seed: 2, sensors: {{lidar: {{scan_time: rotating}}}}}}
-estimator: {{type: ekf}}
-timeouts: {{lockstep_s: 2.0, deadman_s: 0.5, startup_s: 20}}
-robot_id: {robot}
-"""
 
 
 def test_rotating_scans_lockstep_over_zenoh_equal_inprocess(tmp_path: Path) -> None:
@@ -200,9 +185,13 @@ def test_rotating_scans_lockstep_over_zenoh_equal_inprocess(tmp_path: Path) -> N
     tests/test_estimation_nodes.py checks for instantaneous scans)."""
     from mwomr_hil.experiment.manager import run_experiment_distributed
     from nodes_support import robot_id
+    from test_estimation_nodes import YAML  # the EKF's lockstep trial, with rotating scans
 
+    plant = "sensors: {{encoders: {{dropout_prob: 0.05}}}}"
+    assert plant in YAML
     p = tmp_path / "deskew.yaml"
-    p.write_text(LOCKSTEP_YAML.format(robot=robot_id("deskew")))
+    p.write_text(YAML.replace(plant, "sensors: {{lidar: {{scan_time: rotating}}}}").format(
+        duration=2.0, mode="lockstep", robot=robot_id("deskew")))
     exp = load_experiment(p)
     (res,), _ = run_experiment_distributed(exp, tmp_path / "run", progress_bar=False)
     assert res.faulted is None, res.faulted
