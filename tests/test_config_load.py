@@ -260,6 +260,15 @@ def test_control_period_behind_the_bridge_must_be_whole_microseconds() -> None:
     parse_experiment(MINIMAL + "control_rate_hz: 250\nplant: {via: serial}\n", "x.yaml")
 
 
+def test_bridge_deadman_must_outlast_the_command_hold() -> None:
+    # review finding: check accepted deadman_s: 0.01, the bridge then refused it (hold_s =
+    # 20 ms, bridge/core.py) and the trial faulted after startup_s naming no reason
+    err = one_error(MINIMAL + "plant: {via: can, bridge: {deadman_s: 0.01}}\n")
+    assert err.startswith("x.yaml:4:39: plant.bridge.deadman_s: 0.01 s must be longer than "
+                          "the bridge's 20 ms command hold"), err
+    parse_experiment(MINIMAL + "plant: {via: can, bridge: {deadman_s: 0.03}}\n", "x.yaml")
+
+
 def test_unknown_trajectory_type_and_controller_name() -> None:
     errs = errors_of("""\
         name: t

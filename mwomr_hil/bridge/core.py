@@ -42,6 +42,7 @@ from typing import Any, Union
 import numpy as np
 
 from . import protocol as P
+from .settings import COMMAND_HOLD_S
 from .backend import DriverBackend
 from .errors import BackendError, ProtocolError
 from .profiles import DriverProfile
@@ -118,7 +119,7 @@ class BridgeConfig:
     drift_ppm: float = 100.0  # [ppm] clock drift the "host" stamp mapping allows
     #: [s] stamp_mode "mcu": the longest a command answering a sample the bridge has not
     #: received yet is held for it (see Bridge.command)
-    hold_s: float = 0.02
+    hold_s: float = COMMAND_HOLD_S
 
     def __post_init__(self) -> None:
         for name in ("deadman_s", "heartbeat_s", "mcu_timeout_s", "hold_s"):

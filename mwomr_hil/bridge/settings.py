@@ -30,6 +30,10 @@ from typing import Any
 
 from .errors import ProfileError
 
+#: [s] the longest the bridge holds a command stamped for a sample it has not received yet
+#: (``BridgeConfig.hold_s``); a deadman must be longer
+COMMAND_HOLD_S = 0.02
+
 DEFAULT_MCAST_GROUP = "239.74.163.2"
 _TOP = {"profile", "deadman_s", "watchdog_s", "can", "serial", "can_log", "can_record",
         "stamps"}
@@ -219,6 +223,12 @@ def plant_bridge_errors(bridge: Any, where: str = "plant.bridge") -> list[str]:
              "watchdog_s": "positive"}
     for k, kind in kinds.items():
         errs += _typed(f"{where}.{k}", bridge[k], kind) if k in bridge else []
+    dm = bridge.get("deadman_s")
+    if not _typed(f"{where}.deadman_s", dm, "positive") and dm is not None \
+            and dm <= COMMAND_HOLD_S:
+        errs.append(f"{where}.deadman_s: {dm!r} s must be longer than the bridge's "
+                    f"{COMMAND_HOLD_S * 1e3:g} ms command hold (a command stamped for a "
+                    "sample not yet received waits at most that long); e.g. 0.08")
     if "stamps" in bridge and bridge["stamps"] not in ("host", "mcu"):
         errs.append(f"{where}.stamps: expected host or mcu, got {bridge['stamps']!r}")
     if isinstance(bridge.get("profile"), str):
@@ -329,6 +339,10 @@ def from_args(args: argparse.Namespace, base: TransportSettings | None = None
         upd["profile"] = args.profile
     if getattr(args, "deadman_ms", None) is not None:
         upd["deadman_s"] = _num("--deadman-ms", args.deadman_ms) / 1e3
+        if upd["deadman_s"] <= COMMAND_HOLD_S:
+            raise SettingsError(f"--deadman-ms {args.deadman_ms:g}: must be longer than the "
+                                f"bridge's {COMMAND_HOLD_S * 1e3:g} ms command hold "
+                                "(default 80)")
     if getattr(args, "watchdog_ms", None) is not None:
         upd["watchdog_s"] = _num("--watchdog-ms", args.watchdog_ms) / 1e3
     if getattr(args, "stamps", None):

@@ -355,7 +355,9 @@ def _stop_and_drain(mgr: ManagerNode, rec: Any, trial: TrialSpec, reason: str,
     every message they say they sent (5 s each at most)."""
     with contextlib.suppress(Exception):  # the session may be gone: still close the file
         mgr.send("stop", trial.name, reason=reason)
-        alive = [n for n in NODE_NAMES if n in mgr.alive]
+        # the bridge too (the twin behind the emulated board): it publishes the sensors, the
+        # clock and the CAN batches, whose last one goes out at the trial's last command
+        alive = [n for n in (*NODE_NAMES, "bridge") if n in mgr.alive]
 
         def stopped() -> bool:
             return all((st := mgr.statuses.get(n)) is not None and st.trial == trial.name
