@@ -41,7 +41,7 @@ plant:
     - {type: supply_sag, u_max: 3.0, start_s: 35, end_s: 38}
     - {type: sensor_blackout, sensor: lidar, start_s: 40, end_s: 43}
     - {type: encoder_stuck, wheels: [1], start_s: 45, end_s: 46}  # last: the worst (docs/faults.md)
-estimator: {type: ekf}                 # its wheel-consistency gate (on by default) drops the
-                                       # odometry of a stuck encoder (docs/faults.md)
+estimator: {type: ekf}                 # its wheel-consistency gate (on by default) isolates a
+                                       # stuck encoder, fusing the other three (docs/faults.md)
 windows:
   - {name: steady, start_s: 10, end_s: 20}   # before the first fault

@@ -41,7 +41,7 @@ physics_rate_hz: 1000                  # ours
 duration_s: 40                         # ours
 mode: lockstep
 nodes: managed
-feedback: estimate                     # as the paper variant (runs in-process: truth for now)
+feedback: estimate                     # as the paper variant (the EKF on the sensor models)
 plant:
   type: twin
   via: direct

@@ -294,7 +294,8 @@ def add_transport_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--serial-port", default=None, metavar="PATH",
                    help="serial device or pyserial URL (mcu-emulator: where to create its "
                         "pseudo-terminal)")
-    g.add_argument("--baudrate", type=int, default=None, help="serial baud rate (921600)")
+    g.add_argument("--baudrate", type=int, default=None,
+                   help="motor-board serial baud rate (921600; node lidar: 115200)")
     g.add_argument("--profile", default=None, metavar="NAME|FILE",
                    help="driver profile (drivers/profiles/NAME.yaml; default paper_robot)")
     g.add_argument("--deadman-ms", type=float, default=None,

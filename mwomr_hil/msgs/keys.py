@@ -17,7 +17,7 @@ cmd/wheels             controller           WheelCommand: 4 voltages [V], stampe
 cmd/applied            twin / bridge        AppliedCommand: voltages after the limit, deadman
 diag/controller        controller           ControllerDiag: s, k_hat, phase, u_eq, u_bf ...
 truth/pose             twin                 TruePose: ground truth (twin only)
-clock                  twin (lockstep)      Clock: simulation step
+clock                  twin / bridge        Clock: the step's sensor data are out
 tf                     twin                 FrameTransform world -> base (foxglove)
 log                    every node           Log (foxglove.Log)
 status/<node>          every node           NodeStatus: health, state, counters

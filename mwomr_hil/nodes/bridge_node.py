@@ -11,7 +11,8 @@ Wiring::
                 sensors/imu       Imu            (MCU IMU frame, body frame)
                 cmd/applied       AppliedCommand (what was sent to the MCU; deadman zeros)
                 clock             Clock, with --config/--trials-json (the twin behind the
-                                  bridge): after each complete sample of a running trial, as
+                                  bridge): after each complete sample of a prepared or running
+                                  trial (the epoch is known from 'prepare'), as
                                   the twin marks the end of a step's sensor data
                 status/bridge     NodeStatus: bus and MCU errors in decode_errors ("bus:..."),
                                   deadman trips in deadline_misses, MCU faults in reason

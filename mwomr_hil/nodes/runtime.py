@@ -798,8 +798,8 @@ def unix_socket_dir(prefix: str = "mwomr-zenoh-") -> Iterator[str]:
 
     In the system's temporary directory, or ``/tmp`` when that path is too long for a socket
     path (:data:`UNIX_PATH_MAX`). The directory holds an :data:`OWNER_FILE` (host, PID, boot
-    id, PID namespace): a process killed with SIGKILL cannot remove its directory, so each new one first
-    sweeps the directories left by owners that are gone (:func:`sweep_socket_dirs`)."""
+    id, PID namespace): a process killed with SIGKILL cannot remove its directory, so each new
+    one first sweeps the directories left by owners that are gone (:func:`sweep_socket_dirs`)."""
     import shutil
     import tempfile
     d = tempfile.mkdtemp(prefix=prefix)
