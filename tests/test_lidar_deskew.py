@@ -53,6 +53,16 @@ def drive(lidar, t_end_ns: int):
     return scans
 
 
+def room_wall_distance(pose, pts: np.ndarray) -> np.ndarray:
+    """[m] distance of body-frame points ``pts`` (N, 2), seen from ``pose``, to the nearest
+    wall of the default room (x = +-2 m, y = +-1.5 m)."""
+    x, y, th = (float(v) for v in pose)
+    ct, st = math.cos(th), math.sin(th)
+    wx, wy = x + ct * pts[:, 0] - st * pts[:, 1], y + st * pts[:, 0] + ct * pts[:, 1]
+    return np.minimum.reduce([np.abs(wx + 2), np.abs(wx - 2), np.abs(wy + 1.5),
+                              np.abs(wy - 1.5)])
+
+
 # ------------------------------------------------------------------------------- config
 def test_scan_time_is_validated_with_its_key() -> None:
     with pytest.raises(SensorConfigError) as ei:
@@ -119,9 +129,7 @@ def test_deskewed_points_lie_on_the_walls_from_the_stamp_pose() -> None:
     v_body = (ct * 0.3 + st * -0.2, -st * 0.3 + ct * -0.2)  # Rot(-theta) V
 
     def wall_distance(pts: np.ndarray) -> np.ndarray:
-        wx, wy = x + ct * pts[:, 0] - st * pts[:, 1], y + st * pts[:, 0] + ct * pts[:, 1]
-        return np.minimum.reduce([np.abs(wx + 2), np.abs(wx - 2), np.abs(wy + 1.5),
-                                  np.abs(wy - 1.5)])
+        return room_wall_distance((x, y, th), pts)
 
     pts, n_bad = scan_to_body_points(scan, None, (v_body[0], v_body[1], 0.8, 0.1))
     assert n_bad == 0 and pts.shape == (360, 2)
@@ -201,3 +209,91 @@ def test_rotating_scans_lockstep_over_zenoh_equal_inprocess(tmp_path: Path) -> N
     for name in ("t", "truth", "ref", "est", "u_cmd", "u", "s", "k_hat", "est_v"):
         np.testing.assert_array_equal(getattr(res, name), getattr(ref, name), err_msg=name)
     assert np.any(res.est != res.truth)
+
+
+# ------------------------------------------------------------------------------- clockwise
+def test_scan_direction_is_validated_with_its_yaml_line() -> None:
+    assert EstimatorConfig.from_config(None).lidar.scan_direction == "ccw"
+    assert EstimatorConfig.from_config({"lidar": {"scan_direction": "cw"}}).lidar \
+        .scan_direction == "cw"
+    text = ("name: t\ntrajectory: {type: lemniscate}\ncontrollers: [csmc]\n"
+            "plant:\n  type: twin\n"
+            "estimator:\n  type: ekf\n  lidar:\n    scan_direction: clockwise\n")
+    with pytest.raises(ConfigError) as ei:
+        parse_experiment(text, "x.yaml")
+    (err,) = ei.value.errors
+    assert err.startswith("x.yaml:9:") and "estimator.lidar.scan_direction: 'clockwise': " \
+        "choose 'ccw'" in err, err
+
+
+def clockwise_scan(t_ns: int, mount_xy=(0.02, 0.05)):
+    """A clockwise revolution ending at ``t_ns`` (an RPLIDAR's, as its driver stamps and bins
+    it: bins are CCW bearings, taken in the order 0, B-1, ..., 1, the last at the stamp),
+    built by hand: bin i is ray-cast from ``motion`` at its time ``t_ns - (B-1-p_i)/B T``,
+    ``p_i = (B - i) mod B`` (tests/test_lidar_rplidar.py derives that order from the
+    protocol's bytes). The twin's instantaneous lidar does the ray-cast."""
+    room = RoomMap.from_config(None)
+    ref = SensorSuite(lidar=exact_lidar(mount_xy=mount_xy), room=room).lidar
+    scan = ref.scan(t_ns, motion(t_ns))
+    n = scan.ranges.shape[0]
+    r = np.empty(n)
+    for i in range(n):
+        p = (n - i) % n
+        r[i] = ref.true_ranges(motion(t_ns - (n - 1 - p) / n * T_NS))[i]
+    return dataclasses.replace(scan, ranges=r)
+
+
+def test_clockwise_deskew_recovers_the_pose_and_ccw_does_not() -> None:
+    from mwomr_hil.estimation.lidar_loc import LidarLocalizer
+    t = 2 * T_NS
+    scan = clockwise_scan(t)
+    truth = motion(t)
+    x, y, th = truth
+    ct, st = math.cos(th), math.sin(th)
+    vb = (ct * 0.3 + st * -0.2, -st * 0.3 + ct * -0.2)  # Rot(-theta) V of motion()
+    prior = truth + np.array([0.01, -0.01, 0.01])
+    loc = LidarLocalizer(RoomMap.from_config(None))
+
+    def fit(sweep) -> tuple[bool, float, float]:
+        f = loc.fit(scan, prior, sweep)
+        return (f.ok, math.hypot(f.pose[0] - x, f.pose[1] - y),
+                abs(math.degrees(f.pose[2] - th)))
+
+    def wall_distance(sweep) -> float:  # [m] worst point, from the true stamp pose
+        return float(np.max(room_wall_distance(truth, scan_to_body_points(scan, None,
+                                                                          sweep)[0])))
+
+    cw_sweep, ccw_sweep = (vb[0], vb[1], 0.8, 0.1, -1.0), (vb[0], vb[1], 0.8, 0.1, 1.0)
+    # cw: the points are on the walls to rounding, the fit exact (measured 1e-13 mm, 1e-14 deg)
+    ok, dp, dth = fit(cw_sweep)
+    assert wall_distance(cw_sweep) < 1e-9
+    assert ok and dp < 1e-3 and dth < 0.05, (dp, dth)
+    # ccw on the same scan moves each point by the motion of another beam's time: points up
+    # to 0.12 m off the walls, the fit rejected (RMS 35.4 mm > max_rms 30 mm) 17.5 mm and
+    # 0.35 deg off (measured); no de-skew: 0.12 m, a fit 12.4 mm / 2.08 deg off
+    ok, dp, dth = fit(ccw_sweep)
+    assert wall_distance(ccw_sweep) > 0.1
+    assert not ok and dp > 0.01 and dth > 0.2, (ok, dp, dth)
+    assert wall_distance(None) > 0.1 and fit(None)[1] > 0.01
+
+
+def test_ekf_front_end_deskews_a_clockwise_scan_with_scan_direction_cw() -> None:
+    """The same scan through ``EkfEstimator.on_scan``: the filter starts 0.15 s before the
+    stamp at the true pose and velocity (motion() is constant-velocity, which the filter's
+    prediction follows exactly), so its chord velocity is the true one."""
+    t = 2 * T_NS
+    scan, truth = clockwise_scan(t), motion(t)
+    out = {}
+    for d in ("cw", "ccw"):
+        est = EkfEstimator(EstimatorConfig.from_config({"lidar": {"scan_direction": d}}),
+                           scan_period_s=0.1)
+        t0 = t - 3 * T_NS // 2
+        est.reset(t0, motion(t0), (0.3, -0.2, 0.8))
+        fused = est.on_scan(t, scan)
+        f = est.last_fit
+        out[d] = (fused, math.hypot(*(f.pose[:2] - truth[:2])),
+                  abs(math.degrees(f.pose[2] - truth[2])))
+        assert est.health()["lidar.deskewed"] == 1
+    # measured: cw fused, 1e-13 mm / 1e-14 deg; ccw rejected (RMS 35.6 mm), 16.6 mm / 0.24 deg
+    assert out["cw"][0] and out["cw"][1] < 1e-3 and out["cw"][2] < 0.05, out
+    assert not out["ccw"][0] and out["ccw"][1] > 0.01, out

@@ -220,6 +220,44 @@ def test_assembler_drops_partial_and_short_revolutions() -> None:
     assert out[0].t_ns == 7 and np.allclose(out[0].ranges, 1.0)
 
 
+def test_revolution_is_stamped_with_its_last_node_and_carries_its_period() -> None:
+    """Each push is a read of the port at ``clock()``: the revolution is stamped with the read
+    that delivered its last node (not the one of its start flag, nor of the next start
+    flag), and its period runs from its start flag's read to the next one's."""
+    reads = iter([1_000, 2_000, 3_000, 4_000, 5_000])
+    asm = ScanAssembler(min_nodes=100, clock=lambda: next(reads))
+    rev = [MeasurementNode(i == 0, 47, i * 64, 4000) for i in range(360)]
+    assert asm.push(rev[:100]) == []  # read at 1000: the start flag
+    assert asm.push(rev[100:359]) == []  # 2000
+    assert asm.push(rev[359:]) == []  # 3000: the last node
+    assert asm.push([]) == []  # nothing read: no clock
+    (s,) = asm.push(rev[:1])  # 4000: the next start flag completes the revolution
+    assert (s.t_ns, s.period_ns, s.n_nodes) == (3_000, 3_000, 360)
+    (s,) = asm.push(rev[1:] + rev[:1])  # 5000: a whole revolution and the next start flag
+    assert (s.t_ns, s.period_ns) == (5_000, 1_000)
+
+
+def test_bins_come_clockwise_in_time_from_the_protocols_bytes() -> None:
+    """Node j of a revolution (in time) is sent at angle_q6 = 64 j (j degrees, clockwise
+    from the 0-degree axis: the protocol's geometry figure), the start flag on j = 0. Its
+    CCW bearing is -j degrees, the bin (360 - j) mod 360: in time the bins come 0, 359, 358,
+    ..., 1, whatever the mount yaw (it turns the scan's pose, not its bins). Each node's
+    distance encodes j (1 m + j mm, within the binning's 50 mm interpolation gap), so every
+    bin's range gives back when it was taken: ``beam_time_positions(..., cw=True)``, the
+    de-skew's ``scan_direction: cw``."""
+    from mwomr_hil.estimation.lidar_loc import beam_time_positions
+    data = b"".join(encode_node(j == 0, 47, 64 * j, 4 * (1000 + j)) for j in range(360))
+    data += encode_node(True, 47, 0, 4000)  # the next revolution's start flag
+    for mount in (math.pi / 2, -0.3):
+        asm = ScanAssembler(min_nodes=100, mount_yaw=mount, clock=lambda: 1)
+        (scan,) = asm.push(NodeStream().feed(data))
+        j = np.rint((scan.ranges - 1.0) * 1000.0).astype(int)  # time position of each bin
+        np.testing.assert_allclose(scan.ranges, 1.0 + j * 1e-3, rtol=0, atol=1e-9)
+        assert list(np.argsort(j)[:4]) == [0, 359, 358, 357] and np.argmax(j) == 1
+        np.testing.assert_array_equal(j, beam_time_positions(360, np.arange(360), cw=True))
+        assert not np.array_equal(j, beam_time_positions(360, np.arange(360)))
+
+
 # ----------------------------------------------------------------------------- the node
 def test_lidar_node_publishes_scans_over_zenoh(device: RplidarEmulator, tmp_path: Path) -> None:
     robot = robot_id("lidar")

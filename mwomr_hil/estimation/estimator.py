@@ -37,6 +37,7 @@ which components it fuses, gives its noise, and has its own Mahalanobis gate. YA
       lidar: {enabled: true, fuse: [x, y, theta], sigma: [], gate_probability: 0.9999,
               beams: 0, deskew: true,
               scan_period_s: null,  # null: the trial's lidar (rotating: 1/rate_hz, else 0)
+              scan_direction: ccw,  # beams' time order: ccw (index order), cw (RPLIDAR)
               localizer: {max_rms: 0.03, ...}}
       map:   {...}                # default: the twin's map (plant.sensors.map)
 
@@ -257,6 +258,10 @@ class GyroFusion:
         return e + _check_p(self.gate_probability, where)
 
 
+#: ``LidarFusion.scan_direction``
+SCAN_DIRECTIONS = ("ccw", "cw")
+
+
 @dataclass(frozen=True)
 class LidarFusion:
     enabled: bool = True
@@ -279,9 +284,18 @@ class LidarFusion:
     #: [s] time of one revolution; None: the trial's lidar, ``1 / rate_hz`` when
     #: ``plant.sensors.lidar.scan_time`` is ``rotating``, 0 (instantaneous) otherwise
     scan_period_s: float | None = None
+    #: the beams' time order over a revolution, which starts at beam 0 and ends at the stamp:
+    #: ``ccw`` in index order (counter-clockwise bearings; the twin's ``scan_time:
+    #: rotating``), ``cw`` beams 0, B-1, ..., 1 (a clockwise device as the RPLIDAR, whose
+    #: driver stamps a revolution with its last node)
+    scan_direction: str = "ccw"
 
     def validate(self, where: str) -> list[str]:
         e = _check_fuse(tuple(str(f) for f in self.fuse), POSE_ROWS, where)
+        if self.scan_direction not in SCAN_DIRECTIONS:
+            e.append(f"{where}.scan_direction: {self.scan_direction!r}: choose 'ccw' (beams "
+                     "taken in index order, the twin's rotating lidar) or 'cw' (beams 0, "
+                     "B-1, ..., 1: a clockwise device such as the RPLIDAR)")
         if self.scan_period_s is not None and not (math.isfinite(self.scan_period_s)
                                                    and 0.0 <= self.scan_period_s < 10.0):
             e.append(f"{where}.scan_period_s: must be null (the trial's lidar) or a number of "
@@ -427,6 +441,8 @@ class EkfEstimator:
         #: [s] the revolution a scan's beams span, 0: instantaneous or no de-skew
         self.scan_period_s = float(scan_period_s if sp is None else sp) \
             if self.cfg.lidar.deskew else 0.0
+        #: the de-skew's beam time order: +1 ccw (index order), -1 cw (0, B-1, ..., 1)
+        self._scan_dir = -1.0 if self.cfg.lidar.scan_direction == "cw" else 1.0
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any] | None, robot: RobotParams = PAPER,
@@ -742,7 +758,8 @@ class EkfEstimator:
 
     def _sweep(self, t_ns: int, pose: np.ndarray, n: int) -> tuple[float, float, float, float]:
         """The de-skew of a rotating scan stamped ``t_ns`` (its last beam) with ``n`` beams:
-        ``(vx_b, vy_b, omega, period_s)`` for :func:`scan_to_body_points`. The velocity is
+        ``(vx_b, vy_b, omega, period_s, direction)`` for :func:`scan_to_body_points` (beam 0
+        is the first in either direction, so the span is the same). The velocity is
         the filter's mean over the beams, ``(pose(t_ns) - pose(t_0)) / (t_ns - t_0)`` with
         ``t_0 = t_ns - (n-1)/n T`` the first beam's time (the chord of the filter's own
         odometry-driven trajectory: its error is ``|a| dt (T - dt) / 2``, a quarter of the
@@ -760,7 +777,7 @@ class EkfEstimator:
             vx, vy, w = float(v[0]), float(v[1]), float(v[2])
         ct, st = math.cos(float(pose[2])), math.sin(float(pose[2]))
         self.counters["lidar.deskewed"] += 1
-        return (ct * vx + st * vy, -st * vx + ct * vy, float(w), period)
+        return (ct * vx + st * vy, -st * vx + ct * vy, float(w), period, self._scan_dir)
 
     # ---------------------------------------------------------------- output
     def estimate(self, t_ns: int) -> Estimate:

@@ -41,7 +41,7 @@ from ..plant.sensors import RoomMap, SensorConfigError, _dataclass_from
 from .sym3 import adj3, inv_sym3
 
 __all__ = ["LocalizerConfig", "ScanFit", "LidarLocalizer", "ScanLike", "scan_to_body_points",
-           "REJECT_CODES"]
+           "beam_time_positions", "REJECT_CODES"]
 
 #: ``ScanFit.code`` of a rejected fit
 REJECT_CODES = ("non_finite_prior", "too_few_points", "degenerate", "no_inliers",
@@ -205,6 +205,14 @@ def _beam_trig(n: int, angle_min: float, angle_increment: float, mount_yaw: floa
     return np.cos(a), np.sin(a)
 
 
+def beam_time_positions(n: int, idx: np.ndarray, cw: bool = False) -> np.ndarray:
+    """Where beams ``idx`` of a rotating ``n``-beam scan come in time (0 first, n-1 last):
+    ``idx`` itself for a counter-clockwise sweep (the twin's ``scan_time: rotating``); for a
+    clockwise one (a real RPLIDAR: it starts at its 0-degree direction, beam 0, and its
+    bearings then decrease) ``(n - idx) mod n``, i.e. beams 0, n-1, n-2, ..., 1."""
+    return np.mod(n - idx, n) if cw else idx
+
+
 def scan_to_body_points(scan: ScanLike, trig: dict[tuple, tuple[np.ndarray, np.ndarray]]
                         | None = None, sweep: Sequence[float] | None = None
                         ) -> tuple[np.ndarray, int]:
@@ -214,8 +222,11 @@ def scan_to_body_points(scan: ScanLike, trig: dict[tuple, tuple[np.ndarray, np.n
     geometry does not change; the trigonometry is a third of this function's cost): the
     same floats as computing them for the valid beams only (an elementwise ufunc).
 
-    ``sweep = (vx, vy, omega, period_s)`` de-skews a rotating scan (beam i of B taken at
-    ``dt_i = -(B - 1 - i) / B * period_s`` before the stamp, the last beam's time): with the
+    ``sweep = (vx, vy, omega, period_s[, direction])`` de-skews a rotating scan (the sweep
+    starts at beam 0 and ends at the stamp, one beam every ``period_s / B``; ``direction``
+    +1, the default, ccw: in index order, beam i at ``dt_i = -(B - 1 - i) / B * period_s``;
+    -1, cw: beams 0, B-1, ..., 1, beam i at the time position ``p_i = (B - i) mod B``,
+    ``dt_i = -(B - 1 - p_i) / B * period_s``, see :func:`beam_time_positions`): with the
     body velocity ``v = (vx, vy)`` [m/s] in the body frame at the stamp and the yaw rate
     ``omega`` [rad/s], constant over the revolution, the robot at beam i was at
     ``v dt_i`` turned by ``omega dt_i`` (for a constant global velocity ``V``,
@@ -239,8 +250,9 @@ def scan_to_body_points(scan: ScanLike, trig: dict[tuple, tuple[np.ndarray, np.n
     pts[:, 0] = mx + r * cs[0][ok]
     pts[:, 1] = my + r * cs[1][ok]
     if sweep is not None and sweep[3] > 0.0:
-        vx, vy, w, period = (float(v) for v in sweep)
-        dt = (np.flatnonzero(ok) - (n - 1)) * (period / n)  # [s] beam time - stamp
+        vx, vy, w, period = (float(v) for v in sweep[:4])
+        cw = len(sweep) > 4 and sweep[4] < 0
+        dt = (beam_time_positions(n, np.flatnonzero(ok), cw) - (n - 1)) * (period / n)
         a = w * dt
         ca, sa = np.cos(a), np.sin(a)
         bx, by = pts[:, 0].copy(), pts[:, 1]

@@ -276,7 +276,9 @@ class Scan:
     """One revolution, binned; the localiser's ``ScanLike`` (``mwomr_hil.estimation.
     lidar_loc``) and the fields of the ``sensors/lidar`` message."""
 
-    t_ns: int  # [ns] host time the revolution's first node was read
+    #: [ns] host time the revolution's last node was read (the revolution completed; the
+    #: beams were taken over the ``period_ns`` before it, clockwise: bins 0, B-1, ..., 1)
+    t_ns: int
     ranges: np.ndarray  # (beams,) [m]; 0 = no valid node in the bin
     angle_min: float  # [rad] bearing of ranges[0] (counter-clockwise from the 0-deg axis)
     angle_max: float  # [rad] bearing of ranges[-1]
@@ -287,6 +289,8 @@ class Scan:
     range_max: float = 12.0  # [m]
     mount_yaw: float = math.pi / 2.0  # [rad] body angle of the device's 0-deg axis from x_b
     mount_xy: tuple[float, float] = (0.0, 0.0)  # [m] device centre in the body frame
+    #: [ns] the revolution's period: host time from its start flag to the next one
+    period_ns: int = 0
 
     @property
     def angle_increment(self) -> float:
@@ -304,6 +308,13 @@ class ScanAssembler:
     angle must not step back by more than ``max_backstep_deg``, and a start flag must come
     within ``max_start_deg`` of 0 (else it is a node that passed the check bits by chance
     after garbage): such a node is dropped (``out_of_order``).
+
+    Time (``clock``: host ns, read once per :meth:`push`, the time its nodes were read): a
+    revolution is complete when the next start flag arrives; it is stamped with the time
+    its last node was read (``Scan.t_ns``) and carries its period, from its start flag to
+    the next (``Scan.period_ns``). The device turns clockwise from its 0-degree direction,
+    so in time the bins (CCW bearings, :func:`bin_revolution`) come in the order 0, B-1,
+    ..., 1: the de-skew's ``estimator.lidar.scan_direction: cw``.
     """
 
     beams: int = 360
@@ -320,21 +331,26 @@ class ScanAssembler:
     out_of_order: int = 0
     scans: int = 0
     _nodes: list[MeasurementNode] | None = field(default=None, repr=False)
-    _t0: int = 0
+    _t0: int = 0  # [ns] when the current revolution's start flag was read
+    _t_last: int = 0  # [ns] when its latest node was read
 
     def push(self, nodes: list[MeasurementNode]) -> list[Scan]:
+        """The revolutions these nodes (read now, ``clock()``) completed."""
         out: list[Scan] = []
+        if not nodes:
+            return out
+        now = self.clock()
         for nd in nodes:
             if nd.start and nd.angle_q6 > self.max_start_deg * 64:
                 self.out_of_order += 1  # a device starts a revolution near 0 deg: noise
                 continue
             if nd.start:
                 if self._nodes is not None:
-                    s = self._finish(self._nodes, self._t0)
+                    s = self._finish(self._nodes, self._t_last, now - self._t0)
                     if s is not None:
                         out.append(s)
                 self._nodes = [nd]
-                self._t0 = self.clock()
+                self._t0 = self._t_last = now
             elif self._nodes is not None:
                 last = self._nodes[-1].angle_q6
                 wrap = last > 350 * 64 and nd.angle_q6 < 10 * 64  # the start node was < 360
@@ -342,17 +358,20 @@ class ScanAssembler:
                     self.out_of_order += 1
                     continue
                 self._nodes.append(nd)
+                self._t_last = now
         return out
 
-    def _finish(self, nodes: list[MeasurementNode], t0: int) -> Scan | None:
+    def _finish(self, nodes: list[MeasurementNode], t_last: int, period_ns: int
+                ) -> Scan | None:
         if len(nodes) < self.min_nodes:
             self.incomplete += 1
             return None
         self.scans += 1
         ranges, quality, valid = bin_revolution(nodes, self.beams, self.max_gap)
         n = self.beams
-        return Scan(t0, ranges, 0.0, 2.0 * math.pi / n * (n - 1), quality, len(nodes), valid,
-                    self.range_min, self.range_max, self.mount_yaw, self.mount_xy)
+        return Scan(t_last, ranges, 0.0, 2.0 * math.pi / n * (n - 1), quality, len(nodes),
+                    valid, self.range_min, self.range_max, self.mount_yaw, self.mount_xy,
+                    int(period_ns))
 
 
 def bin_revolution(nodes: list[MeasurementNode], beams: int = 360, max_gap: float = 0.05

@@ -5,8 +5,11 @@ mount as the scan's pose, first/last bearing, 0 = no return), so the estimator n
 real scan exactly as a simulated one. Wiring::
 
     publishes   sensors/lidar   LaserScan, one per revolution, stamped with the host's wall
-                                clock when the revolution's first node arrived (the ranges
-                                span the following 1 / rate s)
+                                clock when the revolution's last node arrived (the ranges
+                                span the revolution before it, clockwise: bins 0, B-1, ...,
+                                1; for the EKF's de-skew set ``estimator.lidar.
+                                scan_period_s`` to the period this node logs after its first
+                                revolutions and ``scan_direction: cw``)
                 status/lidar    NodeStatus: device health in ``reason``, protocol counters in
                                 ``decode_errors`` (``resync_bytes``, ``garbage_bytes``,
                                 ``incomplete_revolutions``, ``out_of_order_nodes``)
@@ -88,14 +91,29 @@ class LidarNode(Node):
         self._io.start()
         return self
 
+    #: revolutions whose periods are logged (their median), for ``scan_period_s``
+    PERIOD_SAMPLES = 20
+
     def _io_loop(self) -> None:
+        periods: list[int] = []
         try:
             while not self._io_stop.is_set():
                 for scan in self.driver.read_scans():
                     self.out[keys.LIDAR].put(scan_message(scan, self.frame_id))
+                    if len(periods) < self.PERIOD_SAMPLES:
+                        periods.append(scan.period_ns)
+                        if len(periods) == self.PERIOD_SAMPLES:
+                            self._log_period(periods)
         except Exception as exc:  # the node reports and stops, never dies silently
             self.logger.exception("lidar I/O loop failed")
             self._inbox.put((lambda item, arrival, e=exc: self._io_failed(e), None, None, 0))
+
+    def _log_period(self, periods: list[int]) -> None:
+        p = sorted(periods)[len(periods) // 2] * 1e-9
+        self.log(LOG_INFO, f"revolution period {p * 1e3:.1f} ms (median of {len(periods)}, "
+                           f"{1.0 / p:.2f} Hz): for the EKF's de-skew set estimator.lidar."
+                           f"scan_period_s: {p:.4f} and scan_direction: cw"
+                 if p > 0 else "revolution period not measured (0)")
 
     def _io_failed(self, exc: BaseException) -> None:
         self.log(LOG_ERROR, f"lidar I/O: {exc!r}")
