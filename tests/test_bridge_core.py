@@ -594,3 +594,19 @@ def test_sample_arriving_between_the_check_and_the_hold_releases_the_command() -
     assert b._held is None and b.error_counts().get("held_timeout", 0) == 0
     with pytest.raises(ValueError, match="hold_s = 0.1 must be shorter than deadman_s"):
         BridgeConfig(hold_s=0.1, deadman_s=0.08)
+
+
+def test_refused_command_drops_a_held_one() -> None:
+    # a held command (its sample not in yet) followed by a refused one (non-finite): the zero
+    # goes out, and the held command must not drive the motors afterwards
+    sink = _Sink()
+    proto = sink.protocol
+    b = Bridge(sink, load_profile("paper_robot"),  # type: ignore[arg-type]
+               BridgeConfig(stamp_mode="mcu", epoch_ns=0))
+    for f in _sample_frames(proto, 4, 40_000, [0] * 4, [0.0] * 4):
+        b.handle_frame(f)
+    b.command([2.0, 0, 0, 0], stamp_ns=50_000_000)  # held for sample 5
+    assert b.command([math.nan, 0, 0, 0], stamp_ns=50_000_000) is False
+    b.handle_frame(_sample_frames(proto, 5, 50_000, [0] * 4, [0.0] * 4)[0])
+    assert [c["Enable"] for c in sink.commands()] == [0, 0]  # only the zero went out
+    assert b.counters["held_superseded"] == 1

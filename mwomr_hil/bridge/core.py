@@ -251,13 +251,11 @@ class Bridge:
         if arr.shape != (4,) or not np.all(np.isfinite(arr)):
             self.counters["rejected_nonfinite" if arr.shape == (4,) else "rejected_shape"] += 1
             self.last_error = f"rejected command {list(np.atleast_1d(arr))}: zero sent"
-            self._send_zero(self._ref_counter(stamp_ns))
-            self._last_cmd_ns = self.mono_ns()  # the zero is a command: no deadman on top
+            self._zero_instead(stamp_ns)
             return False
         if self.protocol_mismatch:  # the MCU would misread the frames: never drive it
             self.counters["refused_protocol"] += 1
-            self._send_zero(self._ref_counter(stamp_ns))
-            self._last_cmd_ns = self.mono_ns()
+            self._zero_instead(stamp_ns)
             return False
         um = self.profile.u_max
         over = np.abs(arr) > um
@@ -284,6 +282,16 @@ class Bridge:
             self._send_channels(self.profile.to_channels(arr), enable=True,
                                 ref=self._ref_counter(stamp_ns))
         return True
+
+    def _zero_instead(self, stamp_ns: int | None) -> None:
+        """A refused command: zero now, and an older command still held for its sample
+        never goes out after it (it would drive the motors again)."""
+        with self._tx_lock:
+            if self._held is not None:
+                self._held = None
+                self.counters["held_superseded"] += 1
+            self._send_zero(self._ref_counter(stamp_ns))
+            self._last_cmd_ns = self.mono_ns()  # the zero is a command: no deadman on top
 
     def _send_channels(self, ch: np.ndarray, *, enable: bool, ref: int) -> None:
         with self._tx_lock:  # one Seq per pair, and the pair's halves back to back
