@@ -95,3 +95,14 @@ def test_shipped_experiments_name_their_estimator() -> None:
     smoke = load_experiment(root / "ci_smoke.yaml")
     assert all(t.estimator == {"type": "passthrough"} and t.feedback == "truth"
                for t in smoke.trials)
+
+
+def test_optional_numbers_may_be_written_null() -> None:
+    # the estimator module's docstring writes `delay_s: null`, `scan_period_s: null` (the
+    # default: the trial's IMU / lidar); the loader refused None ("expected a number")
+    from mwomr_hil.estimation.estimator import EstimatorConfig
+    c = EstimatorConfig.from_config({"gyro": {"delay_s": None},
+                                     "lidar": {"scan_period_s": None}})
+    assert c.gyro.delay_s is None and c.lidar.scan_period_s is None
+    d = EstimatorConfig.from_config({})  # the same as leaving them out
+    assert (c.gyro, c.lidar) == (d.gyro, d.lidar)

@@ -290,6 +290,7 @@ def test_ekf_front_end_deskews_a_clockwise_scan_with_scan_direction_cw() -> None
         t0 = t - 3 * T_NS // 2
         est.reset(t0, motion(t0), (0.3, -0.2, 0.8))
         fused = est.on_scan(t, scan)
+        assert est._fix_last_t == (t if fused else None)  # the chord's start (next test)
         f = est.last_fit
         out[d] = (fused, math.hypot(*(f.pose[:2] - truth[:2])),
                   abs(math.degrees(f.pose[2] - truth[2])))
@@ -297,3 +298,35 @@ def test_ekf_front_end_deskews_a_clockwise_scan_with_scan_direction_cw() -> None
     # measured: cw fused, 1e-13 mm / 1e-14 deg; ccw rejected (RMS 35.6 mm), 16.6 mm / 0.24 deg
     assert out["cw"][0] and out["cw"][1] < 1e-3 and out["cw"][2] < 0.05, out
     assert not out["ccw"][0] and out["ccw"][1] > 0.01, out
+
+
+def test_deskew_chord_does_not_take_the_last_fix_for_motion() -> None:
+    """Review finding: a revolution shorter than the configured T (a real lidar's motor
+    drift) puts the previous fix inside the chord's window [t_s - (N-1)/N T, t_s]; its
+    correction (here 5 mm and 0.3 deg) is a jump of the filter's pose, and the chord took it
+    for motion: 66 mm/s and 5.75 deg/s off. Starting the chord just after the fix leaves the
+    error of the filter's own velocity (15.3 / 16.3 mm/s, 2.7 / 2.8 deg/s measured, the
+    velocity state being off after the correction)."""
+    V = (0.3, -0.2, 0.8)  # motion()'s constant global velocity
+    tn = 2 * T_NS
+    errs = {}
+    for prev_dt, bookkeeping in ((T_NS, True), (T_NS - 2_000_000, True),
+                                 (T_NS - 2_000_000, False)):
+        est = EkfEstimator(EstimatorConfig.from_config({"lidar": {"scan_direction": "cw"}}),
+                           scan_period_s=0.1)
+        t0 = tn - 3 * T_NS // 2
+        est.reset(t0, motion(t0), V)
+        tp = tn - prev_dt
+        res = est.ekf.update_pose(tp, motion(tp) + np.array([0.005, 0.0, math.radians(0.3)]),
+                                  np.diag([1e-6, 1e-6, 1e-6]), ("x", "y", "theta"), 1.0, "pose")
+        assert res.accepted
+        est._fix_last_t = tp if bookkeeping else None  # what on_scan records for a fix
+        prior = est.ekf.pose_at(tn)[0]
+        vx, vy, w, *_ = est._sweep(tn, prior, 360)
+        ct, st = math.cos(prior[2]), math.sin(prior[2])
+        vbx, vby = ct * V[0] + st * V[1], -st * V[0] + ct * V[1]
+        errs[(prev_dt, bookkeeping)] = (math.hypot(vx - vbx, vy - vby), abs(w - V[2]))
+    inside, outside = errs[(T_NS - 2_000_000, True)], errs[(T_NS, True)]
+    leaked = errs[(T_NS - 2_000_000, False)]
+    assert inside[0] < 1.2 * outside[0] + 1e-3 and inside[1] < 1.2 * outside[1] + 1e-3, errs
+    assert leaked[0] > 3.0 * inside[0] and leaked[1] > 1.5 * inside[1], errs  # the old chord

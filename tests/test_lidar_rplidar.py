@@ -211,13 +211,15 @@ def test_driver_reports_a_silent_port() -> None:
 
 
 def test_assembler_drops_partial_and_short_revolutions() -> None:
-    asm = ScanAssembler(min_nodes=100, clock=lambda: 7)
+    reads = iter([7, 8, 9, 10])  # one read per revolution (no backlog: see the test below)
+    asm = ScanAssembler(min_nodes=100, clock=lambda: next(reads))
     part = [MeasurementNode(False, 47, i * 64, 4000) for i in range(50)]  # before a start
     rev = [MeasurementNode(i == 0, 47, i * 64, 4000) for i in range(360)]
     short = [MeasurementNode(i == 0, 47, i * 64, 4000) for i in range(20)]
-    out = asm.push(part + rev + short + rev + rev[:1])
+    out = [s for chunk in (part + rev, short, rev, rev[:1]) for s in asm.push(chunk)]
     assert [s.n_nodes for s in out] == [360, 360] and asm.incomplete == 1
     assert out[0].t_ns == 7 and np.allclose(out[0].ranges, 1.0)
+    assert asm.coalesced == 0
 
 
 def test_revolution_is_stamped_with_its_last_node_and_carries_its_period() -> None:
@@ -292,3 +294,18 @@ def test_lidar_node_publishes_scans_over_zenoh(device: RplidarEmulator, tmp_path
         fit = loc.fit(sample, truth + np.array([0.02, 0.02, -2 * DEG]))
         assert fit.ok and np.hypot(*(fit.pose[:2] - truth[:2])) < 0.01
         assert abs(fit.pose[2] - truth[2]) < 0.5 * DEG
+
+
+def test_a_backlog_of_whole_revolutions_in_one_read_keeps_the_newest() -> None:
+    # review finding: a late reader gets several revolutions in one read; all of them got
+    # that read's time as their stamp and period 0, and the estimator then dropped the
+    # repeated stamps as out of order. Of the revolutions read whole at once only the newest
+    # is kept (counted coalesced); one begun in an earlier read keeps its own stamp.
+    reads = iter([1_000_000, 2_000_000, 400_000_000])
+    asm = ScanAssembler(min_nodes=100, clock=lambda: next(reads))
+    rev = [MeasurementNode(i == 0, 47, i * 64, 4000) for i in range(360)]
+    assert asm.push(rev[:1]) == [] and asm.push(rev[1:]) == []  # revolution A
+    out = asm.push(rev + rev + rev[:1])  # B, C and D's start flag in one read
+    assert [(s.t_ns, s.period_ns) for s in out] == [(2_000_000, 399_000_000),
+                                                    (400_000_000, 0)]
+    assert asm.coalesced == 1 and asm.scans == 2

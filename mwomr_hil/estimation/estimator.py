@@ -419,6 +419,7 @@ class EkfEstimator:
         self._enc_last_t: int | None = None
         self._imu_last_t: int | None = None
         self._scan_last_t: int | None = None
+        self._fix_last_t: int | None = None  # stamp of the last lidar fix fused [ns]
         self._beams = self.cfg.lidar.beams
         self._odom_rows = tuple(ODOM_ROWS.index(f) for f in self.cfg.odom.fuse)
         self._gyro_R = np.array([[self.cfg.gyro.sigma ** 2]])
@@ -458,7 +459,7 @@ class EkfEstimator:
         self._t0 = int(t0_ns)
         self.counters.clear()
         self._enc_prev = None
-        self._enc_last_t = self._imu_last_t = self._scan_last_t = None
+        self._enc_last_t = self._imu_last_t = self._scan_last_t = self._fix_last_t = None
         self._beams = self.cfg.lidar.beams
         self.last_fit = None
         self._odom_rows = tuple(ODOM_ROWS.index(f) for f in self.cfg.odom.fuse)
@@ -754,6 +755,8 @@ class EkfEstimator:
         cov = np.diag(np.square(c.sigma)) if c.sigma else fit.cov
         res: UpdateResult = self.ekf.update_pose(t_ns, fit.pose, cov, c.fuse,
                                                  c.gate_probability, "pose")
+        if res.accepted:
+            self._fix_last_t = t_ns
         return res.accepted
 
     def _sweep(self, t_ns: int, pose: np.ndarray, n: int) -> tuple[float, float, float, float]:
@@ -764,9 +767,15 @@ class EkfEstimator:
         ``t_0 = t_ns - (n-1)/n T`` the first beam's time (the chord of the filter's own
         odometry-driven trajectory: its error is ``|a| dt (T - dt) / 2``, a quarter of the
         ``|a| T^2 / 2`` of the velocity at the stamp), rotated into the body frame at the
-        stamp; the velocity at the stamp when ``t_0`` is older than the filter's history."""
+        stamp; the velocity at the stamp when ``t_0`` is older than the filter's history.
+        The chord starts after the last lidar fix if that is later than ``t_0`` (a lidar whose
+        revolution is shorter than T): the fix's correction is a jump of the filter's pose,
+        not a motion, and would go into the velocity whole."""
         period = self.scan_period_s
         span_ns = int(round(period * 1e9 * (n - 1) / n))
+        lf = self._fix_last_t
+        if lf is not None and span_ns > 0 and lf >= t_ns - span_ns:
+            span_ns = t_ns - lf - 1  # from just after the last fix
         first = self.ekf.pose_at(t_ns - span_ns) if span_ns > 0 else None
         if first is not None:
             f = 1e9 / span_ns

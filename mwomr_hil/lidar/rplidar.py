@@ -289,7 +289,8 @@ class Scan:
     range_max: float = 12.0  # [m]
     mount_yaw: float = math.pi / 2.0  # [rad] body angle of the device's 0-deg axis from x_b
     mount_xy: tuple[float, float] = (0.0, 0.0)  # [m] device centre in the body frame
-    #: [ns] the revolution's period: host time from its start flag to the next one
+    #: [ns] the revolution's period: host time from its start flag to the next one; 0: not
+    #: known (its start flag and its end came in one read)
     period_ns: int = 0
 
     @property
@@ -329,6 +330,9 @@ class ScanAssembler:
     clock: Callable[[], int] = time.time_ns
     incomplete: int = 0
     out_of_order: int = 0
+    #: revolutions dropped because a later one completed in the same read: they waited in
+    #: the port's buffer, and their read time says nothing of when their beams were taken
+    coalesced: int = 0
     scans: int = 0
     _nodes: list[MeasurementNode] | None = field(default=None, repr=False)
     _t0: int = 0  # [ns] when the current revolution's start flag was read
@@ -346,8 +350,15 @@ class ScanAssembler:
                 continue
             if nd.start:
                 if self._nodes is not None:
+                    within = self._t0 == now  # this whole revolution came in this read
                     s = self._finish(self._nodes, self._t_last, now - self._t0)
                     if s is not None:
+                        if within and out and out[-1].period_ns == 0:
+                            # a backlog (the reader was late): of the revolutions read whole
+                            # at once, only the newest is kept (one read time for all)
+                            out.pop()
+                            self.coalesced += 1
+                            self.scans -= 1
                         out.append(s)
                 self._nodes = [nd]
                 self._t0 = self._t_last = now
@@ -557,7 +568,8 @@ class RplidarDriver:
         a = self.assembler
         return {"nodes": self.stream.nodes, "resync_bytes": self.stream.resync_bytes,
                 "garbage_bytes": self.garbage_bytes, "scans": a.scans,
-                "incomplete_revolutions": a.incomplete, "out_of_order_nodes": a.out_of_order}
+                "incomplete_revolutions": a.incomplete, "out_of_order_nodes": a.out_of_order,
+                "coalesced_revolutions": a.coalesced}
 
     def close(self) -> None:
         """Stop scanning, stop the motor, close the port (safe to call twice)."""

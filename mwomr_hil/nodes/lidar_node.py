@@ -12,7 +12,8 @@ real scan exactly as a simulated one. Wiring::
                                 revolutions and ``scan_direction: cw``)
                 status/lidar    NodeStatus: device health in ``reason``, protocol counters in
                                 ``decode_errors`` (``resync_bytes``, ``garbage_bytes``,
-                                ``incomplete_revolutions``, ``out_of_order_nodes``)
+                                ``incomplete_revolutions``, ``out_of_order_nodes``,
+                                ``coalesced_revolutions``)
 
 At start the node asks the device for GET_INFO and GET_HEALTH (logged; a health of "error" is
 answered with RESET once), then SCAN; revolutions are read on an I/O thread. On SIGINT/SIGTERM
@@ -100,7 +101,7 @@ class LidarNode(Node):
             while not self._io_stop.is_set():
                 for scan in self.driver.read_scans():
                     self.out[keys.LIDAR].put(scan_message(scan, self.frame_id))
-                    if len(periods) < self.PERIOD_SAMPLES:
+                    if len(periods) < self.PERIOD_SAMPLES and scan.period_ns > 0:
                         periods.append(scan.period_ns)
                         if len(periods) == self.PERIOD_SAMPLES:
                             self._log_period(periods)

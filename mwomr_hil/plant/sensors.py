@@ -139,6 +139,8 @@ def _coerce(v: Any, default: Any, key: str) -> Any:
             raise ValueError(f"{key}: expected an integer, got {v!r}")
         return int(v)
     if isinstance(default, float) or default is None:
+        if v is None and default is None:  # an optional number left unset, written `null`
+            return None
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ValueError(f"{key}: expected a number, got {v!r}")
         v = float(v)
