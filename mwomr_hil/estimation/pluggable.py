@@ -43,6 +43,7 @@ import numpy as np
 from ..model.params import PAPER, RobotParams
 from ..plant.sensors import ImuConfig, LidarConfig
 from .estimator import EkfEstimator, EstimatorConfig
+from .steps import StepSamples
 
 __all__ = ["EkfPluginEstimate", "EkfPlugin", "DEFAULT_ESTIMATOR", "estimator_type"]
 
@@ -101,7 +102,7 @@ class EkfPlugin:
         self._fixed = False  # a lidar fix has been fused
         #: the samples an early estimate needs: 1 wheel encoders, 2 IMU (the enabled ones)
         self._need = (1 if self.cfg.odom.enabled else 0) | (2 if self.cfg.gyro.enabled else 0)
-        self._have: dict[int, int] = {}  # stamp -> which of them are in
+        self._steps = StepSamples(self._need)  # which of them are in, per stamp
         self.reset()
 
     @classmethod
@@ -124,7 +125,7 @@ class EkfPlugin:
         self._scans = []
         self._step_t = None
         self._fixed = False
-        self._have = {}
+        self._steps.clear()
 
     def update(self, sample: Any) -> EkfPluginEstimate | None:
         """Feed one sample; never raises on a bad one (counted in :meth:`health`). Returns
@@ -154,14 +155,8 @@ class EkfPlugin:
         else:
             e.counters["unknown_sample"] += 1
         if bit & self._need and type(t) is int and self._fixed and \
-                (self._step_t is None or t > self._step_t):
-            have = self._have.get(t, 0) | bit
-            if have == self._need:
-                self._have.clear()
-                return self._estimate(t)
-            if len(self._have) > 16:  # samples of steps that never completed
-                self._have.clear()
-            self._have[t] = have
+                (self._step_t is None or t > self._step_t) and self._steps.add(t, bit):
+            return self._estimate(t)
         return None
 
     def _estimate(self, t_ns: int) -> EkfPluginEstimate:

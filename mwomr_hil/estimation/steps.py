@@ -1,8 +1,8 @@
 """When a step's early estimate can go out (pure): the bookkeeping of the estimator plug-ins'
 contract (``update`` returns a step's estimate once the samples it needs of that stamp are
 all in; ``end_of_step`` is the fallback when one was lost). Used by the odometry estimator
-(:mod:`mwomr_hil.estimation.odometry`); :class:`~mwomr_hil.estimation.pluggable.EkfPlugin`
-keeps the same logic inline."""
+(:mod:`mwomr_hil.estimation.odometry`) and the EKF plug-in
+(:class:`~mwomr_hil.estimation.pluggable.EkfPlugin`)."""
 
 from __future__ import annotations
 

@@ -727,17 +727,17 @@ UNIX_PATH_MAX = 107
 OWNER_FILE = "owner"
 
 
-def _owner_alive(d: str) -> bool | None:
+def _owner_alive(d: str, me: list[str]) -> bool | None:
     """Whether the process named by ``d``'s owner file still runs: True, False, or None when
     that cannot be told (no readable owner file, another host's, boot's or PID namespace's
-    process)."""
+    process than ``me``, this process's :func:`_owner_identity`)."""
     try:
         fields = open(os.path.join(d, OWNER_FILE), encoding="ascii").read().split()
         host, pid_s, boot, ns = fields
         pid = int(pid_s)
     except (OSError, ValueError):
         return None
-    me_host, _, me_boot, me_ns = _owner_identity()
+    me_host, _, me_boot, me_ns = me
     if (host, boot, ns) != (me_host, me_boot, me_ns):
         return None
     try:
@@ -777,6 +777,7 @@ def sweep_socket_dirs(parent: str, prefix: str = "mwomr-zenoh-") -> list[str]:
     except OSError:
         return removed
     uid = os.getuid()
+    me = _owner_identity()  # once: two /proc reads
     for n in names:
         d = os.path.join(parent, n)
         try:
@@ -785,7 +786,7 @@ def sweep_socket_dirs(parent: str, prefix: str = "mwomr-zenoh-") -> list[str]:
             continue
         if not stat.S_ISDIR(st.st_mode) or st.st_uid != uid:
             continue
-        if _owner_alive(d) is False:
+        if _owner_alive(d, me) is False:
             shutil.rmtree(d, ignore_errors=True)
             removed.append(d)
     return removed
