@@ -54,6 +54,17 @@ from .result import TrialResult
 from .spec import ExperimentSpec, TrialSpec
 
 NODE_NAMES = ("twin", "estimator", "controller")
+
+
+def trial_nodes(trial: TrialSpec) -> tuple[str, ...]:
+    """The nodes whose faults end a trial and whose messages are drained at its end: the
+    three of :data:`NODE_NAMES`, and the bridge when the twin runs behind it (``plant.via``
+    can or serial: it publishes the sensors, the clock and the CAN batches, whose last one
+    goes out at the trial's last command). Readiness is waited for on :data:`NODE_NAMES`
+    only: the twin starts its bridge child, which may come up after ``prepare`` and join
+    at ``start``."""
+    via = getattr(trial.plant, "via", "direct")
+    return (*NODE_NAMES, "bridge") if via in ("can", "serial") else NODE_NAMES
 #: real time: trial time 0 is this far after ``start`` is sent, so every node has it [ns]
 REALTIME_LEAD_NS = 200_000_000
 #: key suffixes whose counts the manager does not wait for when draining (they keep changing)
@@ -279,8 +290,10 @@ def run_trial_distributed(mgr: ManagerNode, exp: ExperimentSpec, trial: TrialSpe
     mgr.lost.clear()
     mgr.statuses.clear()
 
+    nodes = trial_nodes(trial)
+
     def node_faults() -> bool:
-        for n in NODE_NAMES:
+        for n in nodes:
             st = mgr.statuses.get(n)
             if st is not None and st.trial == trial.name and st.state == "faulted":
                 msg = f"{n}: {st.reason}"
@@ -355,9 +368,7 @@ def _stop_and_drain(mgr: ManagerNode, rec: Any, trial: TrialSpec, reason: str,
     every message they say they sent (5 s each at most)."""
     with contextlib.suppress(Exception):  # the session may be gone: still close the file
         mgr.send("stop", trial.name, reason=reason)
-        # the bridge too (the twin behind the emulated board): it publishes the sensors, the
-        # clock and the CAN batches, whose last one goes out at the trial's last command
-        alive = [n for n in (*NODE_NAMES, "bridge") if n in mgr.alive]
+        alive = [n for n in trial_nodes(trial) if n in mgr.alive]
 
         def stopped() -> bool:
             return all((st := mgr.statuses.get(n)) is not None and st.trial == trial.name
