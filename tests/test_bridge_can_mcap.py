@@ -11,6 +11,7 @@ frames of each id, equal to the ``cmd/wheels`` messages of the same MCAP.
 from __future__ import annotations
 
 import json
+import os
 import random
 import subprocess
 import sys
@@ -163,7 +164,8 @@ def test_only_the_bridge_and_the_twin_may_put_the_can_frames() -> None:
 
 
 # ----------------------------------------------------------------------------- a real trial
-def _run(tmp_path: Path, record: bool | None, duration: float = 1.0) -> dict:
+def _run(tmp_path: Path, record: bool | None, duration: float = 1.0,
+         env: dict[str, str] | None = None) -> dict:
     exp = yaml.safe_load((ROOT / "experiments" / "paper_lemniscate.yaml").read_text())
     exp["name"] = "can-mcap"
     exp["plant"]["via"] = "can"
@@ -177,7 +179,7 @@ def _run(tmp_path: Path, record: bool | None, duration: float = 1.0) -> dict:
     p = subprocess.run([sys.executable, "-m", "mwomr_hil.cli", "run", str(cfg), "--out",
                         str(out), "--only", "bfanftsmc", "--duration", str(duration),
                         "--no-figures"],
-                       capture_output=True, text=True, timeout=300)  # liveness bound
+                       capture_output=True, text=True, timeout=300, env=env)  # liveness bound
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     (trial,) = json.loads((out / "report.json").read_text())["trials"]
     assert trial.get("faulted") in (None, ""), trial["faulted"]
@@ -256,3 +258,30 @@ def test_without_can_record_there_is_no_can_channel(tmp_path: Path) -> None:
     chans, msgs, _ = _read(t["mcap"])
     assert TOPIC not in chans
     assert len(msgs["mwomr/mwomr0/" + keys.CMD]) == t["samples"] == 100  # the trial ran
+
+
+def test_the_bridge_is_ready_before_the_trial_starts(tmp_path: Path) -> None:
+    """The twin's bridge child comes up after the manager's first ``prepare`` (it is started
+    with the twin's process); the manager repeats ``prepare`` and sends ``start`` only when
+    the bridge, too, reports ready for the trial. Before, the bridge joined at ``start`` and
+    its first bus sample could be stamped before it knew the epoch (seen once under load: a
+    command stamped 0, 99 of 100 samples)."""
+    # the bridge child starts 3 s late (a sitecustomize on its PYTHONPATH sleeps in the
+    # process whose command line is `... node bridge ...`): past the first 'prepare'
+    site = tmp_path / "late-bridge"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(
+        "import sys, time\n"
+        "if sys.orig_argv[1:5] == ['-m', 'mwomr_hil.cli', 'node', 'bridge']:\n"
+        "    time.sleep(3.0)\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(site), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    t = _run(tmp_path, None, env=env)
+    _, msgs, _ = _read(t["mcap"])
+    control = [(lt, m) for lt, m in msgs["mwomr/mwomr0/" + keys.TRIAL_CONTROL]]
+    (start_t,) = [lt for lt, m in control if m["command"] == "start"]
+    assert sum(m["command"] == "prepare" for _, m in control) >= 1
+    ready = [lt for lt, m in msgs["mwomr/mwomr0/" + keys.status("bridge")]
+             if m["state"] == "ready" and m["trial"] == t["name"]]
+    assert ready and min(ready) < start_t, (ready[:3], start_t)
+    assert len(msgs["mwomr/mwomr0/" + keys.CMD]) == t["samples"] == 100

@@ -60,13 +60,16 @@ def trial_nodes(trial: TrialSpec) -> tuple[str, ...]:
     """The nodes whose faults end a trial and whose messages are drained at its end: the
     three of :data:`NODE_NAMES`, and the bridge when the twin runs behind it (``plant.via``
     can or serial: it publishes the sensors, the clock and the CAN batches, whose last one
-    goes out at the trial's last command). Readiness is waited for on :data:`NODE_NAMES`
-    only: the twin starts its bridge child, which may come up after ``prepare`` and join
-    at ``start``."""
+    goes out at the trial's last command). Readiness is waited for on all of them
+    too: the twin starts its bridge child, which may come up after the first ``prepare``,
+    so the manager repeats ``prepare`` until every one of them is ready."""
     via = getattr(trial.plant, "via", "direct")
     return (*NODE_NAMES, "bridge") if via in ("can", "serial") else NODE_NAMES
 #: real time: trial time 0 is this far after ``start`` is sent, so every node has it [ns]
 REALTIME_LEAD_NS = 200_000_000
+#: ``prepare`` is repeated this often until every node of the trial is ready [s]: a node
+#: whose subscription matched after the first one (the bridge a twin behind it starts) gets it
+PREPARE_REPEAT_S = 0.5
 #: key suffixes whose counts the manager does not wait for when draining (they keep changing)
 _NOT_DRAINED = ("status/",)
 
@@ -314,7 +317,19 @@ def run_trial_distributed(mgr: ManagerNode, exp: ExperimentSpec, trial: TrialSpe
     def all_ready() -> bool:
         # ... and the recorder has demonstrably received from every node: zenoh drops what a
         # publisher puts in the first milliseconds after a new subscription matches
-        return all(is_ready(n) and rec.count(keys.status(n)) > 0 for n in NODE_NAMES)
+        return all(is_ready(n) and rec.count(keys.status(n)) > 0 for n in nodes)
+
+    next_prepare = 0.0
+
+    def prepared() -> bool:
+        # (re)send 'prepare' until all are ready: nodes ignore a duplicate of their trial's
+        nonlocal next_prepare
+        if all_ready():
+            return True
+        if time.monotonic() >= next_prepare:
+            mgr.send("prepare", trial.name, epoch, digest)
+            next_prepare = time.monotonic() + PREPARE_REPEAT_S
+        return False
 
     rec = Recorder(mgr.session, mgr.keys.robot, path).start()
     try:
@@ -324,10 +339,9 @@ def run_trial_distributed(mgr: ManagerNode, exp: ExperimentSpec, trial: TrialSpe
         rec.add_metadata("mwomr.experiment", {"name": exp.name, "source": exp.source,
                                               "raw_json": json.dumps(exp.raw, default=repr)})
         epoch = now_ns() if trial.mode != "realtime" else 0
-        mgr.send("prepare", trial.name, epoch, digest)
-        if not mgr.wait_for(all_ready, startup, abort=node_faults) and not faults:
+        if not mgr.wait_for(prepared, startup, abort=node_faults) and not faults:
             not_ready = [f"{n} ({st.state if (st := mgr.statuses.get(n)) else 'no status'})"
-                         for n in NODE_NAMES if not is_ready(n)]
+                         for n in nodes if not is_ready(n)]
             faults.append(f"nodes not ready within timeouts.startup_s = {startup:g} s: "
                           f"{', '.join(not_ready) or 'not heard by the recorder'}")
         if not faults and trial.mode == "realtime":

@@ -84,8 +84,8 @@ class TrialNode(Node):
             self.set_state("idle", self.reason if self.state == "faulted" else "")
 
     def _prepare(self, msg: TrialControl) -> None:
-        if self.state in ("ready", "running") and msg.trial == self.trial:
-            return  # duplicate
+        if self.state != "idle" and msg.trial == self.trial:
+            return  # a repeat (the manager repeats 'prepare' until all nodes are ready)
         self.trial = msg.trial
         self.step = -1
         trial = self.trials.get(msg.trial)
