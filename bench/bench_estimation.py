@@ -155,7 +155,7 @@ robot_id: bench{kind}{pid}
 
 
 def distributed_step_us(kind: str, duration: float, tmp: str,
-                        compose: tuple[str, ...] = ()) -> float:
+                        compose: tuple[str, ...] = (), rt_priority: int = 0) -> float:
     """Mean wall interval [us] between the ``clock`` messages of a lockstep run (as the
     recorder received them)."""
     import os
@@ -173,8 +173,10 @@ def distributed_step_us(kind: str, duration: float, tmp: str,
     path.write_text(DIST_YAML.format(kind=kind, duration=duration, feedback=fb, estimator=est,
                                      pid=os.getpid()))
     exp = load_experiment(path)
+    from mwomr_hil.nodes.runtime import ZenohOptions
     (res,), (mcap,) = run_experiment_distributed(exp, Path(tmp) / kind, progress_bar=False,
-                                                 compose=compose)
+                                                 compose=compose,
+                                                 zenoh=ZenohOptions(rt_priority=rt_priority))
     assert res.faulted is None, res.faulted
     msgs = _scan(Path(mcap))[0]
     clock = [lt for k, v in msgs.items() if k.endswith("/clock") for lt, _ in v]
@@ -193,6 +195,9 @@ def main() -> int:
     ap.add_argument("--compose", action="append", default=[], metavar="A+B",
                     help="distributed runs with these nodes in one process "
                          "(e.g. estimator+controller)")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                    help="distributed runs with every process under SCHED_FIFO at priority N "
+                         "(`mwomr-hil run --rt-priority N`)")
     args = ap.parse_args()
     tr = trial(args.duration)
     n = tr.n_steps
@@ -266,7 +271,8 @@ def main() -> int:
             for _ in range(args.repeats):  # interleaved, so machine load hits all alike
                 for kind in dsteps:
                     dsteps[kind].append(distributed_step_us(kind, args.dist_duration, tmp,
-                                                            tuple(args.compose)))
+                                                            tuple(args.compose),
+                                                            args.rt_priority))
         med = {k: statistics.median(v) for k, v in dsteps.items()}
         low = {k: min(v) for k, v in dsteps.items()}
         allruns = ", ".join(f"{k} " + "/".join(f"{x:.0f}" for x in v) for k, v in dsteps.items())

@@ -355,6 +355,28 @@ def _cpu_s(pid: int) -> float:
     return tot / os.sysconf("SC_CLK_TCK")
 
 
+#: ``--rt-priority`` of this bench run (:func:`apply_rt_priority`): the node processes get it
+RT_PRIORITY = 0
+
+
+def add_rt_priority_argument(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                    help="run this bench and every process it starts (the baseline rings, the "
+                         "nodes, the manager: `mwomr-hil run --rt-priority N`) under "
+                         "SCHED_FIFO at priority N, so baselines and trials are scheduled alike")
+
+
+def apply_rt_priority(priority: int) -> None:
+    """``--rt-priority``: this process to SCHED_FIFO (children inherit it: the rings), the
+    node processes started with the option; prints what this process runs at."""
+    global RT_PRIORITY
+    from mwomr_hil.nodes.runtime import scheduling, set_realtime_priority
+    RT_PRIORITY = priority
+    if priority:
+        set_realtime_priority(priority)
+    print(f"scheduling: {scheduling()} (this bench, the baseline rings and the node processes)")
+
+
 def distributed(exp: Any, trial: TrialSpec, work: Path, compose: tuple[str, ...] = ()
                 ) -> tuple[Any, dict[str, float], Path]:
     """Run one trial over Zenoh (three node processes, or fewer with ``compose``, + this
@@ -362,7 +384,8 @@ def distributed(exp: Any, trial: TrialSpec, work: Path, compose: tuple[str, ...]
     recording, MCAP path)."""
     exp = dataclasses.replace(exp, trials=(trial,))
     path = work / f"{trial.mode}.mcap"
-    with managed_nodes(exp, trial.robot_id, work / "nodes", compose) as (procs, zmgr):
+    with managed_nodes(exp, trial.robot_id, work / "nodes", compose,
+                       rt_priority=RT_PRIORITY) as (procs, zmgr):
         with zmgr.open() as session, ManagerNode(session, trial.robot_id) as mgr:
             missing = mgr.wait_alive(NODE_NAMES, 60)
             if missing:
@@ -416,7 +439,9 @@ def main() -> None:
     ap.add_argument("--compose", action="append", default=[], metavar="A+B",
                     help="also run the trial with these nodes in one process (e.g. "
                          "estimator+controller), interleaved with the separate processes")
+    add_rt_priority_argument(ap)
     args = ap.parse_args()
+    apply_rt_priority(args.rt_priority)
 
     exp = load_experiment(args.yaml)
     trial = next(t for t in exp.trials if t.controller.name == args.controller)

@@ -33,8 +33,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_lockstep import (cpu_line, distributed, hop_sizes, ping_chain,  # noqa: E402
-                            traffic_ring, traffic_spec)
+from bench_lockstep import (add_rt_priority_argument, apply_rt_priority,  # noqa: E402
+                            cpu_line, distributed, hop_sizes, ping_chain, traffic_ring,
+                            traffic_spec)
 
 from mwomr_hil.experiment.config import load_experiment  # noqa: E402
 from mwomr_hil.experiment.recorder import decode_channel, read_trial  # noqa: E402
@@ -54,7 +55,9 @@ def main() -> None:
     ap.add_argument("--yaml", default=str(ROOT / "experiments" / "paper_lemniscate.yaml"))
     ap.add_argument("--compose", action="append", default=[], metavar="A+B",
                     help="run these nodes in one process (e.g. estimator+controller)")
+    add_rt_priority_argument(ap)
     args = ap.parse_args()
+    apply_rt_priority(args.rt_priority)
 
     period = 1.0 / args.rate
     exp = load_experiment(args.yaml)

@@ -319,3 +319,33 @@ def test_external_nodes_started_elsewhere(tmp_path: Path, procs: Procs) -> None:
     ref = run_trial_inprocess(exp.trials[0])
     for name in SERIES:
         np.testing.assert_array_equal(getattr(res, name), getattr(ref, name), err_msg=name)
+
+
+def test_run_with_rt_priority_gives_every_process_it_and_the_same_floats(tmp_path: Path
+                                                                         ) -> None:
+    """``mwomr-hil run --rt-priority 2``: each node process says in its log that all its
+    threads run under SCHED_FIFO 2 (runtime.run_nodes_process reads /proc/self/task), and
+    the trial's floats equal the in-process runner's (scheduling changes timing, never
+    results: lockstep). Where SCHED_FIFO is not allowed, each process warns and runs anyway."""
+    robot = robot_id()
+    cfg = write_experiment(tmp_path / "exp.yaml", robot=robot, controllers="[bfanftsmc]",
+                           duration=1.0)
+    r = subprocess.run([sys.executable, "-m", "mwomr_hil.cli", "run", str(cfg), "--out",
+                        str(tmp_path / "out"), "--no-figures", "--rt-priority", "2"],
+                       capture_output=True, text=True, timeout=300)  # a liveness bound
+    assert r.returncode == 0, r.stderr
+    allowed = subprocess.run([sys.executable, "-c", "import os; os.sched_setscheduler(0, "
+                              "os.SCHED_FIFO, os.sched_param(1))"]).returncode == 0
+    for n in NODE_NAMES:
+        log = (tmp_path / "out" / "logs" / f"{robot}-{n}.log").read_text()
+        if allowed:
+            assert "--rt-priority 2: threads by scheduling fifo:2 " in log, (n, log[-2000:])
+            assert "other" not in log.split("threads by scheduling", 1)[1].split("\n", 1)[0]
+        else:
+            assert "cannot switch to SCHED_FIFO" in log, (n, log[-2000:])
+    (entry,) = json.loads((tmp_path / "out" / "report.json").read_text())["trials"]
+    exp = load_experiment(cfg)
+    _, res = read_trial(entry["mcap"])
+    ref = run_trial_inprocess(exp.trials[0])
+    for name in SERIES:
+        np.testing.assert_array_equal(getattr(res, name), getattr(ref, name), err_msg=name)

@@ -124,6 +124,7 @@ def test_external_nodes_report_clock_offset_and_latency(tmp_path: Path, procs: P
         assert abs(h["offset_ns"]) <= h["error_bound_ns"], (name, h)
         assert h["rtt_median_ns"] >= h["rtt_min_ns"]
         assert h["msgs_version"] == VERSION and h["software"] == __version__
+        assert h["scheduling"] == "other"  # started without --rt-priority
     md = (tmp_path / "out" / "report.md").read_text()
     assert "## Hosts" in md and "| csmc | controller |" in md
     exp = load_experiment(cfg)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import os
 import signal
 import stat
@@ -113,6 +114,80 @@ def test_zenoh_options_args_round_trip_and_clear_errors(tmp_path: Path) -> None:
         ZenohOptions(connect=("127.0.0.1:7447",))
     with pytest.raises(NodeError, match="no such file"):
         ZenohOptions(config_file=str(tmp_path / "missing.json5"))
+
+
+def test_rt_priority_option_round_trips_and_is_checked() -> None:
+    p = argparse.ArgumentParser()
+    add_zenoh_arguments(p)
+    opts = ZenohOptions.from_args(p.parse_args(["--rt-priority", "12", "--listen",
+                                                "tcp/127.0.0.1:7447"]))
+    assert opts.rt_priority == 12
+    assert opts.to_args()[-2:] == ["--rt-priority", "12"]  # what a child process is given
+    assert ZenohOptions.from_args(p.parse_args(opts.to_args())) == opts
+    assert ZenohOptions.from_args(p.parse_args([])).rt_priority == 0  # default: not asked
+    assert "--rt-priority" not in ZenohOptions().to_args()
+    for bad in (-1, 100, True, "5", 2.0):  # Linux SCHED_FIFO priorities are 1..99
+        with pytest.raises(NodeError, match=r"--rt-priority .*: give a SCHED_FIFO priority "
+                                            r"from 1 to 99 \(0: the OS's default"):
+            ZenohOptions(rt_priority=bad)  # type: ignore[arg-type]
+
+
+def test_rt_priority_not_permitted_warns_once_and_goes_on(monkeypatch: pytest.MonkeyPatch,
+                                                         capsys: pytest.CaptureFixture[str]
+                                                         ) -> None:
+    """No CAP_SYS_NICE / rtprio limit (EPERM from sched_setscheduler, simulated here; the real
+    switch is tested on node processes below): a warning naming the fix, the default
+    scheduling kept, asked once per process."""
+    import errno
+
+    from mwomr_hil.nodes import runtime
+    calls = []
+
+    def refuse(pid: int, policy: int, param: Any) -> None:
+        calls.append((pid, policy, param.sched_priority))
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+    monkeypatch.setattr(runtime, "_RT_RESULT", None)
+    monkeypatch.setattr(runtime.os, "sched_setscheduler", refuse)
+    before = runtime.scheduling()
+    assert runtime.set_realtime_priority(7) == before  # unchanged (this test process's)
+    assert runtime.set_realtime_priority(7) == before
+    assert calls == [(0, os.SCHED_FIFO, 7)]  # asked once
+    err = capsys.readouterr().err
+    assert err.count("--rt-priority 7: cannot switch to SCHED_FIFO (Operation not "
+                     "permitted); running under the default scheduling") == 1, err
+    assert "ulimit -r 7" in err and "CAP_SYS_NICE" in err
+
+
+def _fifo_allowed() -> bool:
+    """Whether this machine lets a process switch to SCHED_FIFO (tried in a child)."""
+    r = subprocess.run([sys.executable, "-c", "import os; os.sched_setscheduler(0, "
+                        "os.SCHED_FIFO, os.sched_param(1))"], capture_output=True)
+    return r.returncode == 0
+
+
+def test_node_process_runs_every_thread_at_its_rt_priority(tmp_path: Path,
+                                                          procs: Procs) -> None:
+    """``--rt-priority 3``: every thread of the node process (the Zenoh runtime's, the node
+    thread, the pool numpy started before the session) under SCHED_FIFO 3, read from
+    /proc/<pid>/task; where the machine does not allow SCHED_FIFO, the warning and a node
+    that runs anyway."""
+    from mwomr_hil.nodes.runtime import thread_scheduling
+    robot = robot_id()
+    cfg = write_experiment(tmp_path / "exp.yaml", robot=robot)
+    with watching(robot) as (s, watcher, node_opts):
+        opts = dataclasses.replace(node_opts, rt_priority=3)
+        p = start_watched(procs, watcher, "controller", cfg, opts)
+        wait_until(lambda: watcher.last("controller") is not None, 10, "its status")
+        threads = thread_scheduling(p.pid)
+        if _fifo_allowed():
+            assert set(threads) == {"fifo:3"} and threads["fifo:3"] >= 3, threads
+            wait_until(lambda: "threads by scheduling" in log_of(p), 10, "its log line")
+            assert "--rt-priority 3: threads by scheduling fifo:3 " in log_of(p), log_of(p)
+        else:
+            assert "fifo:3" not in threads, threads
+            wait_until(lambda: "cannot switch to SCHED_FIFO" in log_of(p), 10, "the warning")
+        assert procs.stop(p) == 0, log_of(p)
+    assert thread_scheduling(os.getpid()).keys() <= {"other"}  # this test process untouched
 
 
 def test_unix_socket_endpoints_and_their_directory() -> None:

@@ -31,6 +31,7 @@ Per robot id of the experiment:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import signal
@@ -48,7 +49,7 @@ from ..msgs import keys
 from ..msgs.codec import ns_to_time
 from ..msgs.types import VERSION, NodeStatus, TrialControl
 from ..nodes.runtime import (Node, NodeError, ZenohOptions, loopback_mesh, now_ns,
-                             unix_socket_dir)
+                             scheduling, unix_socket_dir)
 from ..nodes.trials import actuator_limit, timeout, trial_digest, trial_json, trial_to_dict
 from .result import TrialResult
 from .spec import ExperimentSpec, TrialSpec
@@ -473,7 +474,7 @@ def measure_hosts(session: Any, robot: str, nodes: Sequence[str], n: int = 16,
     """Clock offset and latency from this process to each node (RFC 5905 on-wire exchanges,
     :func:`~mwomr_hil.security.clock.estimate_clock_offset`): ``{node: {"offset_ns",
     "error_bound_ns", "latency_ns", "rtt_min_ns", "rtt_median_ns", "samples", "lost",
-    "host", "software", "msgs_version"}}``, or ``{node: {"error": why}}``."""
+    "host", "software", "msgs_version", "scheduling"}}``, or ``{node: {"error": why}}``."""
     from ..security.clock import ClockSyncError, estimate_clock_offset, sync_key
     out: dict[str, dict[str, Any]] = {}
     for node in nodes:
@@ -487,7 +488,8 @@ def measure_hosts(session: Any, robot: str, nodes: Sequence[str], n: int = 16,
                      "latency_ns": est.latency_ns, "rtt_min_ns": est.rtt_min_ns,
                      "rtt_median_ns": est.rtt_median_ns, "samples": est.samples,
                      "lost": est.lost, "host": info.get("host"),
-                     "software": info.get("software"), "msgs_version": info.get("msgs_version")}
+                     "software": info.get("software"), "msgs_version": info.get("msgs_version"),
+                     "scheduling": info.get("scheduling")}
     return out
 
 
@@ -507,7 +509,10 @@ def _trial_metadata(exp: ExperimentSpec, trial: TrialSpec, epoch: int,
              "control_period_ns": trial.control_period_ns,
              "physics_rate_hz": trial.physics_rate_hz, "duration_s": trial.duration_s,
              "feedback": feedback_description(trial),
-             "theta": "continuous (not wrapped); the error e3 is wrapped to (-pi, pi]"}
+             "theta": "continuous (not wrapped); the error e3 is wrapped to (-pi, pi]",
+             # the manager's (the recorder's) scheduling: fifo:N under `run --rt-priority N`,
+             # which managed nodes get too; external nodes say theirs in "hosts"
+             "scheduling": scheduling()}
     if hosts:
         extra["hosts"] = hosts
     return {"trial": trial.name, "experiment": exp.name, "source": exp.source,
@@ -646,6 +651,7 @@ def _run_group(exp: ExperimentSpec, trials: list[TrialSpec], robot: str, idxs: l
             mesh = loopback_mesh(["manager", *map(process_name, groups)], socket_dir=sockets)
             if user.secured:
                 mesh = _secure_mesh(mesh, user)
+            mesh = _with_rt_priority(mesh, user.rt_priority)  # the manager's too
             tfile = out / "logs" / f"{_safe(robot)}-trials.json"
             tfile.parent.mkdir(parents=True, exist_ok=True)
             tfile.write_text(json.dumps([trial_to_dict(trials[i]) for i in idxs],
@@ -655,7 +661,8 @@ def _run_group(exp: ExperimentSpec, trials: list[TrialSpec], robot: str, idxs: l
                                  listen=(*m.listen, *user.listen),
                                  connect=tuple(user.connect),
                                  multicast_scouting=False, tls_dir=user.tls_dir,
-                                 tls_name=user.tls_name, mtls=user.mtls, acl=user.acl)
+                                 tls_name=user.tls_name, mtls=user.mtls, acl=user.acl,
+                                 rt_priority=user.rt_priority)
             procs = stack.enter_context(NodeProcesses(robot, tfile, mesh, out / "logs",
                                                       groups=groups))
         else:
@@ -747,18 +754,30 @@ def _secure_mesh(mesh: dict[str, ZenohOptions], user: ZenohOptions
     return out
 
 
+def _with_rt_priority(mesh: dict[str, ZenohOptions], rt_priority: int
+                      ) -> dict[str, ZenohOptions]:
+    """Every process of a managed run at the run's ``--rt-priority`` (0: unchanged)."""
+    if not rt_priority:
+        return mesh
+    return {n: dataclasses.replace(o, rt_priority=rt_priority) for n, o in mesh.items()}
+
+
 @contextlib.contextmanager
 def managed_nodes(exp: ExperimentSpec, robot: str, work_dir: Path,
-                  compose: Sequence[str] = ()) -> Iterator[tuple[NodeProcesses, ZenohOptions]]:
+                  compose: Sequence[str] = (), rt_priority: int = 0
+                  ) -> Iterator[tuple[NodeProcesses, ZenohOptions]]:
     """Start the node processes for ``robot`` (tests, benches); yields them and the Zenoh
-    options to join their mesh (Unix sockets in a directory removed at the end)."""
+    options to join their mesh (Unix sockets in a directory removed at the end); with
+    ``rt_priority``, every process (the one opening the yielded options too) under
+    SCHED_FIFO at that priority."""
     groups = process_groups(compose)
     tfile = work_dir / f"{_safe(robot)}-trials.json"
     work_dir.mkdir(parents=True, exist_ok=True)
     tfile.write_text(json.dumps([trial_to_dict(t) for t in exp.trials if t.robot_id == robot],
                                 default=repr))
     with unix_socket_dir() as sockets:
-        mesh = loopback_mesh(["manager", *map(process_name, groups)], socket_dir=sockets)
+        mesh = _with_rt_priority(loopback_mesh(["manager", *map(process_name, groups)],
+                                               socket_dir=sockets), rt_priority)
         with NodeProcesses(robot, tfile, mesh, work_dir, groups=groups) as procs:
             yield procs, mesh["manager"]
 

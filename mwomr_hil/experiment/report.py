@@ -239,12 +239,15 @@ def _hosts_lines(report: Mapping[str, Any]) -> list[str]:
             def ms(k: str, h: Mapping[str, Any] = h) -> str:
                 v = _num(h.get(k))
                 return "—" if v is None else f"{v / 1e6:.3f}"
-            rows.append([t["label"], node, str(h.get("host") or "?"), ms("offset_ns"),
+            host = str(h.get("host") or "?")
+            if h.get("scheduling"):  # fifo:N under --rt-priority N, else other
+                host += f" ({h['scheduling']})"
+            rows.append([t["label"], node, host, ms("offset_ns"),
                          ms("error_bound_ns"), ms("latency_ns"), ms("rtt_median_ns"),
                          f"{h.get('samples', '?')} exchanges, {h.get('lost', 0)} lost"])
     if not rows:
         return []
-    header = ["trial", "node", "host", "clock offset [ms]", "± bound [ms]",
+    header = ["trial", "node", "host (scheduling)", "clock offset [ms]", "± bound [ms]",
               "latency [ms]", "median RTT [ms]", "measurement"]
     return ["## Hosts", "",
             "Nodes started on other hosts (`nodes: external`): each node's clock minus the "

@@ -323,7 +323,7 @@ def bridge_zenoh_options(zopts: ZenohOptions) -> ZenohOptions:
     the command line or in the ``--zenoh-config`` file, and listens on an OS-chosen port
     (Zenoh's peer default; ``tls/`` under TLS), never on this process's own. It has this
     process's security: the same ``--zenoh-config`` file, TLS identity, ``--no-mtls`` and
-    ``--acl``. The identity is the twin's: the access-control policy gives ``twin`` every key
+    ``--acl``, and its ``--rt-priority``. The identity is the twin's: the access-control policy gives ``twin`` every key
     the bridge puts (sensors/**, cmd/applied, clock; status, log and sync are open), so the
     plant's host needs no ``bridge`` certificate (that one stays with the robot's bridge).
 
@@ -344,7 +344,7 @@ def bridge_zenoh_options(zopts: ZenohOptions) -> ZenohOptions:
                         listen=(f"{'tls' if tls_on or zopts.secured else 'tcp'}/[::]:0",),
                         config_file=zopts.config_file, multicast_scouting=False,
                         tls_dir=zopts.tls_dir, tls_name=zopts.tls_name, mtls=zopts.mtls,
-                        acl=zopts.acl)
+                        acl=zopts.acl, rt_priority=zopts.rt_priority)
 
 
 def _bridge_command(settings: TransportSettings, zopts: ZenohOptions, robot: str,

@@ -80,8 +80,17 @@ class ZenohOptions:
     tls_name: str | None = None  # TLS identity (certificate CN), e.g. "controller"
     mtls: bool = True  # with TLS: mutual authentication (client certificates)
     acl: bool = False  # enforce mwomr_hil.security.acl's policy (needs the TLS identity)
+    #: SCHED_FIFO priority (1-99) of the process that opens the session and of every thread
+    #: it starts from then on, Zenoh's included (:func:`set_realtime_priority`); 0: the OS's
+    #: default scheduling. Not a Zenoh option, but one every process takes and hands on
+    rt_priority: int = 0
 
     def __post_init__(self) -> None:
+        if isinstance(self.rt_priority, bool) or not isinstance(self.rt_priority, int) \
+                or not 0 <= self.rt_priority <= RT_PRIORITY_MAX:
+            raise NodeError(f"--rt-priority {self.rt_priority!r}: give a SCHED_FIFO priority "
+                            f"from 1 to {RT_PRIORITY_MAX} (0: the OS's default scheduling), "
+                            "e.g. --rt-priority 10")
         if (self.tls_dir is None) != (self.tls_name is None):
             raise NodeError("--tls-dir and --tls-name go together: give both (e.g. --tls-dir "
                             "/etc/mwomr-hil/tls --tls-name controller)")
@@ -142,6 +151,8 @@ class ZenohOptions:
                 out.append("--no-mtls")
         if self.acl:
             out.append("--acl")
+        if self.rt_priority:
+            out += ["--rt-priority", str(self.rt_priority)]
         return out
 
     @classmethod
@@ -151,10 +162,15 @@ class ZenohOptions:
                    listen=tuple(getattr(ns, "listen", ()) or ()),
                    config_file=getattr(ns, "zenoh_config", None), multicast_scouting=ms,
                    tls_dir=getattr(ns, "tls_dir", None), tls_name=getattr(ns, "tls_name", None),
-                   mtls=not getattr(ns, "no_mtls", False), acl=bool(getattr(ns, "acl", False)))
+                   mtls=not getattr(ns, "no_mtls", False), acl=bool(getattr(ns, "acl", False)),
+                   rt_priority=getattr(ns, "rt_priority", 0) or 0)
 
     def open(self) -> zenoh.Session:
-        """Open a session (close it: use ``with opts.open() as session:``)."""
+        """Open a session (close it: use ``with opts.open() as session:``). With
+        ``rt_priority``, the calling thread goes to SCHED_FIFO first, so that the threads
+        Zenoh starts for the session (and every thread started later) inherit it."""
+        if self.rt_priority:
+            set_realtime_priority(self.rt_priority)
         try:
             return zenoh.open(self.to_config())
         except zenoh.ZError as exc:
@@ -176,6 +192,73 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
                    help="disable multicast discovery (use explicit --connect/--listen)")
     from ..security.zenoh_config import add_security_arguments
     add_security_arguments(parser)
+    g = parser.add_argument_group("scheduling")
+    g.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="run this process's threads (Zenoh's too) under SCHED_FIFO at priority "
+                        f"N (1-{RT_PRIORITY_MAX}; needs CAP_SYS_NICE or an rtprio limit, "
+                        "docs/deployment.md); processes this one starts get it too; default 0: "
+                        "the OS's normal scheduling")
+
+
+#: the highest SCHED_FIFO priority on Linux
+RT_PRIORITY_MAX = 99
+#: what :func:`set_realtime_priority` did in this process (None: not asked)
+_RT_RESULT: str | None = None
+
+
+def set_realtime_priority(priority: int) -> str:
+    """Put this process's threads under SCHED_FIFO at ``priority``: the calling one and those
+    already running (e.g. OpenBLAS's pool, started at numpy's import); threads started
+    afterwards inherit the policy from their creator (Linux), which is why
+    :meth:`ZenohOptions.open` calls this before the session starts Zenoh's threads. Returns
+    what the calling thread runs at (:func:`scheduling`).
+
+    Not permitted (no CAP_SYS_NICE, ``ulimit -r`` below ``priority``) or not supported: one
+    warning on stderr naming the fix, and the process goes on under the default scheduling: a
+    node that cannot get its priority still runs its trial (the deadline misses it then
+    reports say so). Idempotent per process."""
+    global _RT_RESULT
+    if _RT_RESULT is not None:
+        return _RT_RESULT
+    try:
+        param = os.sched_param(priority)
+        os.sched_setscheduler(0, os.SCHED_FIFO, param)
+        with contextlib.suppress(OSError):
+            for tid in os.listdir("/proc/self/task"):
+                with contextlib.suppress(OSError):  # (a thread that just ended)
+                    os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
+    except (OSError, AttributeError) as exc:  # AttributeError: no sched_* (not Linux)
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        print(f"mwomr-hil: --rt-priority {priority}: cannot switch to SCHED_FIFO ({why}); "
+              "running under the default scheduling. Allow it with CAP_SYS_NICE or an rtprio "
+              f"limit of at least {priority} (`ulimit -r {priority}`, /etc/security/limits.conf; "
+              "docs/deployment.md)", file=sys.stderr, flush=True)
+    _RT_RESULT = scheduling()
+    return _RT_RESULT
+
+
+def scheduling(tid: int = 0) -> str:
+    """The scheduling of a thread (0: the calling one): ``fifo:N``, ``rr:N`` or ``other``."""
+    try:
+        pol = os.sched_getscheduler(tid)
+        prio = os.sched_getparam(tid).sched_priority
+    except (OSError, AttributeError):
+        return "unknown"
+    names = {getattr(os, "SCHED_FIFO", -1): "fifo", getattr(os, "SCHED_RR", -2): "rr"}
+    return f"{names[pol]}:{prio}" if pol in names else "other"
+
+
+def thread_scheduling(pid: int | None = None) -> Counter[str]:
+    """How many threads of a process (default this one) run under each scheduling (Linux
+    ``/proc/<pid>/task``): e.g. ``{"fifo:10": 23}``; empty where there is no /proc."""
+    out: Counter[str] = Counter()
+    try:
+        tids = os.listdir(f"/proc/{pid or os.getpid()}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        out[scheduling(int(tid))] += 1
+    return out
 
 
 def _gilstate_ensure() -> Callable[[], int] | None:
@@ -636,6 +719,12 @@ def run_nodes_process(makers: Sequence[Callable[[zenoh.Session], Node]], zopts: 
     try:
         with zopts.open() as session, contextlib.ExitStack() as stack:
             nodes = [stack.enter_context(make(session)) for make in makers]
+            if zopts.rt_priority and nodes:  # what the threads got (some may predate open)
+                got = thread_scheduling()
+                want = f"fifo:{zopts.rt_priority}"
+                nodes[0].log(LOG_INFO if set(got) == {want} else LOG_WARNING,
+                             f"--rt-priority {zopts.rt_priority}: threads by scheduling "
+                             + ", ".join(f"{k} {v}" for k, v in sorted(got.items())))
             if install_signals:
                 def on_signal(signum: int, frame: FrameType | None) -> None:
                     for n in nodes:

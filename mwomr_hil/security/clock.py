@@ -60,11 +60,13 @@ def sync_key(robot: str, node: str) -> str:
 
 def node_info(node: str) -> dict[str, Any]:
     """What a node says about itself in every clock reply: ``{"node", "msgs_version"
-    (:data:`mwomr_hil.msgs.types.VERSION`), "software" (mwomr-hil version), "host", "pid"}``."""
+    (:data:`mwomr_hil.msgs.types.VERSION`), "software" (mwomr-hil version), "host", "pid",
+    "scheduling" (of the calling thread: ``fifo:N`` with ``--rt-priority N``, else ``other``)}``."""
     from .. import __version__
     from ..msgs.types import VERSION
+    from ..nodes.runtime import scheduling
     return {"node": node, "msgs_version": VERSION, "software": __version__,
-            "host": socket.gethostname(), "pid": os.getpid()}
+            "host": socket.gethostname(), "pid": os.getpid(), "scheduling": scheduling()}
 
 
 def offset_from_exchange(t1: int, t2: int, t3: int, t4: int) -> tuple[float, int]:
