@@ -59,7 +59,8 @@ from mwomr_hil.experiment.runner import run_trial_inprocess  # noqa: E402
 from mwomr_hil.experiment.spec import TrialSpec  # noqa: E402
 from mwomr_hil.msgs import keys  # noqa: E402
 from mwomr_hil.nodes.estimator import INPUTS, EstimatorNode  # noqa: E402
-from mwomr_hil.nodes.runtime import loopback_mesh, unix_socket_dir  # noqa: E402
+from mwomr_hil.nodes.runtime import (loopback_mesh, recorder_rt_priority,  # noqa: E402
+                                     unix_socket_dir)
 
 #: the estimator inputs after which it publishes the step's estimate (nodes.placeholder's
 #: pass-through: pose and wheel speeds; the EKF plug-in: encoders and IMU); others: the clock
@@ -71,6 +72,10 @@ TWIN_KEYS = (keys.ENCODERS, keys.IMU, keys.POSE_SENSOR, keys.LIDAR, keys.CLOCK, 
 TWIN_BATCHED = (keys.APPLIED, keys.TRUTH, keys.TF)
 
 _COMMON = textwrap.dedent("""
+    import os
+    if int(os.environ.get("MWOMR_BENCH_FIFO", "0")):  # --rt-priority, before Zenoh's threads
+        os.sched_setscheduler(0, os.SCHED_FIFO,
+                              os.sched_param(int(os.environ["MWOMR_BENCH_FIFO"])))
     import json, sys, threading, time, zenoh
     from mwomr_hil.nodes.runtime import pin_thread_state
 
@@ -237,12 +242,14 @@ def _run_group(script: str, roles: list[str], driver: str, args: list[str]
     with unix_socket_dir() as sockets:
         mesh = json.dumps({r: [list(o.listen), list(o.connect)]
                            for r, o in loopback_mesh(roles, socket_dir=sockets).items()})
-        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        def env(role: str) -> dict[str, str]:  # --rt-priority: the recorder one below
+            prio = recorder_rt_priority(RT_PRIORITY) if role == "rec" else RT_PRIORITY
+            return dict(os.environ, PYTHONPATH=str(ROOT), MWOMR_BENCH_FIFO=str(prio))
         procs = {r: subprocess.Popen([sys.executable, "-c", script, r, mesh, *args],
-                                     stdout=subprocess.DEVNULL, env=env)
+                                     stdout=subprocess.DEVNULL, env=env(r))
                  for r in roles if r != driver}
         drv = subprocess.Popen([sys.executable, "-c", script, driver, mesh, *args],
-                               stdout=subprocess.PIPE, text=True, env=env)
+                               stdout=subprocess.PIPE, text=True, env=env(driver))
         procs[driver] = drv
         cpu: dict[str, float] = {}
         codes: dict[str, int] = {}
@@ -361,20 +368,24 @@ RT_PRIORITY = 0
 
 def add_rt_priority_argument(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                    help="run this bench and every process it starts (the baseline rings, the "
-                         "nodes, the manager: `mwomr-hil run --rt-priority N`) under "
-                         "SCHED_FIFO at priority N, so baselines and trials are scheduled alike")
+                    help="every process under SCHED_FIFO as `mwomr-hil run --rt-priority N` "
+                         "runs them (nodes at N, this process, the manager, at N-1), the "
+                         "baseline rings alike (their recorder at N-1), so ratios stay fair")
 
 
 def apply_rt_priority(priority: int) -> None:
-    """``--rt-priority``: this process to SCHED_FIFO (children inherit it: the rings), the
-    node processes started with the option; prints what this process runs at."""
+    """``--rt-priority N`` as ``mwomr-hil run`` gives it: the node processes and the baseline
+    rings' processes at N, this process (the manager, its recorder) and the same-traffic
+    ring's recorder one below (``recorder_rt_priority``); prints it."""
     global RT_PRIORITY
     from mwomr_hil.nodes.runtime import scheduling, set_realtime_priority
     RT_PRIORITY = priority
     if priority:
-        set_realtime_priority(priority)
-    print(f"scheduling: {scheduling()} (this bench, the baseline rings and the node processes)")
+        set_realtime_priority(recorder_rt_priority(priority))
+        print(f"scheduling: nodes and ring processes fifo:{priority}, this process (the "
+              f"manager) and the rings' recorder {scheduling()}")
+    else:
+        print(f"scheduling: {scheduling()} (every process)")
 
 
 def distributed(exp: Any, trial: TrialSpec, work: Path, compose: tuple[str, ...] = ()

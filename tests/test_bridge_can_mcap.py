@@ -280,7 +280,13 @@ def test_the_bridge_is_ready_before_the_trial_starts(tmp_path: Path) -> None:
     _, msgs, _ = _read(t["mcap"])
     control = [(lt, m) for lt, m in msgs["mwomr/mwomr0/" + keys.TRIAL_CONTROL]]
     (start_t,) = [lt for lt, m in control if m["command"] == "start"]
-    assert sum(m["command"] == "prepare" for _, m in control) >= 1
+    # a reset, then 'prepare' repeated every 0.5 s (manager.PREPARE_REPEAT_S) while the
+    # bridge was late (3 s), 'start', the end
+    commands = [m["command"] for _, m in control]
+    assert commands[0] == "stop" and control[0][1]["reason"] == "reset before prepare"
+    n_prep = commands.index("start") - 1
+    assert commands[1:1 + n_prep] == ["prepare"] * n_prep and n_prep >= 2, commands
+    assert commands[1 + n_prep:] == ["start", "stop"], commands
     ready = [lt for lt, m in msgs["mwomr/mwomr0/" + keys.status("bridge")]
              if m["state"] == "ready" and m["trial"] == t["name"]]
     assert ready and min(ready) < start_t, (ready[:3], start_t)

@@ -610,3 +610,43 @@ def test_refused_command_drops_a_held_one() -> None:
     b.handle_frame(_sample_frames(proto, 5, 50_000, [0] * 4, [0.0] * 4)[0])
     assert [c["Enable"] for c in sink.commands()] == [0, 0]  # only the zero went out
     assert b.counters["held_superseded"] == 1
+
+
+def test_bridge_node_whose_bus_io_ended_stays_faulted_through_prepare_and_start(
+        tmp_path) -> None:
+    """The manager repeats 'prepare' until every node is ready (manager.PREPARE_REPEAT_S): a
+    bridge whose bus I/O loop has ended must answer each prepare/start with 'faulted' and the
+    reason, under the trial's name (the manager ends the trial on it), never 'ready'. The
+    I/O failure is forced (run_io raises) on a real bridge, node and Zenoh session; the
+    end-to-end trial behind the bridge is tests/test_bridge_trial.py."""
+    from mwomr_hil.msgs.codec import ns_to_time
+    from mwomr_hil.msgs.types import TrialControl
+    from mwomr_hil.nodes.bridge_node import BridgeNode
+    from mwomr_hil.nodes.runtime import ZenohOptions
+    r = Rig("can", tmp_path)
+
+    def broken(stop, sink) -> None:
+        raise RuntimeError("bus gone")
+    r.bridge.run_io = broken  # type: ignore[method-assign]
+    try:
+        with ZenohOptions(mode="peer", multicast_scouting=False).open() as s, \
+                BridgeNode(s, "bridgefault", r.bridge) as node:
+            deadline = time.monotonic() + 10  # a liveness bound for the I/O thread
+            while node._io_failed is None and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert node._io_failed == "bridge I/O loop: RuntimeError('bus gone')"
+
+            def control(command: str) -> None:
+                node.on_trial_control(TrialControl(
+                    timestamp=ns_to_time(1), seq=0, command=command,  # type: ignore[arg-type]
+                    trial="t1", epoch_ns=1_000_000_000, digest=""), 0)
+            for command in ("prepare", "prepare", "start"):
+                control(command)
+                assert (node.state, node.trial, node.reason) == (
+                    "faulted", "t1", "bridge I/O loop: RuntimeError('bus gone')"), command
+            control("stop")
+            assert node.state == "idle"  # the manager's wait for the end of the trial
+            control("prepare")
+            assert node.state == "faulted"  # and the next trial faults on it too
+    finally:
+        r.close()

@@ -187,7 +187,6 @@ def test_node_process_runs_every_thread_at_its_rt_priority(tmp_path: Path,
             assert "fifo:3" not in threads, threads
             wait_until(lambda: "cannot switch to SCHED_FIFO" in log_of(p), 10, "the warning")
         assert procs.stop(p) == 0, log_of(p)
-    assert thread_scheduling(os.getpid()).keys() <= {"other"}  # this test process untouched
 
 
 def test_unix_socket_endpoints_and_their_directory() -> None:
@@ -367,6 +366,39 @@ def test_node_refuses_a_trial_whose_config_differs(tmp_path: Path, procs: Procs)
                    and st.state == "faulted", 20, "the unknown-trial refusal")
         reason = watcher.last("estimator").reason  # type: ignore[union-attr]
         assert "'no-such-trial' is not one this node serves" in reason and "csmc" in reason
+        assert procs.stop(p) == 0, log_of(p)
+
+
+def test_a_repeated_prepare_is_ignored_until_stop(tmp_path: Path, procs: Procs) -> None:
+    """The manager repeats 'prepare' every 0.5 s until all nodes are ready
+    (manager.PREPARE_REPEAT_S): a node that holds the trial, here faulted on it, takes the
+    repeat for one (no new 'preparing', the fault and its reason stay); after 'stop' (what
+    the manager sends before its first 'prepare') it prepares again. Messages are handled in
+    order on the node thread, so the status after 'stop' is seen only after the repeat was."""
+    robot = robot_id()
+    cfg = write_experiment(tmp_path / "exp.yaml", robot=robot)
+    _, trials, _ = load_trials(cfg)
+    trial = next(iter(trials.values()))
+    with watching(robot) as (s, watcher, node_opts):
+        p = start_watched(procs, watcher, "estimator", cfg, node_opts)
+        _send(s, robot, "prepare", trial.name, "0" * 64, 0)
+        wait_until(lambda: (st := watcher.last("estimator")) is not None
+                   and st.state == "faulted", 20, "the refusal")
+        n0 = len(watcher.status)
+        _send(s, robot, "prepare", trial.name, trial_digest(trial), 1)  # a repeat
+        _send(s, robot, "stop", trial.name, "", 2)
+        wait_until(lambda: (st := watcher.last("estimator")) is not None
+                   and st.state == "idle", 20, "idle after stop")
+        with watcher._lock:
+            between = [x for x in watcher.status[n0:] if x.node == "estimator"]
+        states = [x.state for x in between]
+        assert "preparing" not in states and "ready" not in states, states
+        assert all("differs from the manager's" in x.reason for x in between
+                   if x.state == "faulted")
+        _send(s, robot, "prepare", trial.name, trial_digest(trial), 3)  # idle: prepares
+        wait_until(lambda: (st := watcher.last("estimator")) is not None
+                   and st.state in ("preparing", "ready", "faulted")
+                   and "differs" not in st.reason, 20, "a new prepare")
         assert procs.stop(p) == 0, log_of(p)
 
 

@@ -176,6 +176,10 @@ def main(args: argparse.Namespace) -> int:
         print("mwomr-hil run: --compose applies to the node processes, not to --inprocess",
               file=sys.stderr)
         return 2
+    if getattr(args, "rt_priority", 0) and args.inprocess:
+        print("mwomr-hil run: --rt-priority applies to the processes of a distributed run "
+              "(the nodes, the manager), not to --inprocess", file=sys.stderr)
+        return 2
     backend = BACKENDS["inprocess" if args.inprocess else "distributed"]
     if not args.inprocess:
         import functools

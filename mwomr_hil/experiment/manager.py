@@ -49,7 +49,8 @@ from ..msgs import keys
 from ..msgs.codec import ns_to_time
 from ..msgs.types import VERSION, NodeStatus, TrialControl
 from ..nodes.runtime import (Node, NodeError, ZenohOptions, loopback_mesh, now_ns,
-                             scheduling, unix_socket_dir)
+                             recorder_rt_priority, scheduling, set_default_scheduling,
+                             unix_socket_dir)
 from ..nodes.trials import actuator_limit, timeout, trial_digest, trial_json, trial_to_dict
 from .result import TrialResult
 from .spec import ExperimentSpec, TrialSpec
@@ -69,7 +70,9 @@ def trial_nodes(trial: TrialSpec) -> tuple[str, ...]:
 #: real time: trial time 0 is this far after ``start`` is sent, so every node has it [ns]
 REALTIME_LEAD_NS = 200_000_000
 #: ``prepare`` is repeated this often until every node of the trial is ready [s]: a node
-#: whose subscription matched after the first one (the bridge a twin behind it starts) gets it
+#: whose subscription matched after the first one (the bridge a twin behind it starts) gets it.
+#: Nodes take a ``prepare`` of the trial they hold in any state but idle for a repeat; a
+#: ``stop`` of the trial goes first, so that one left over from an earlier run is idle
 PREPARE_REPEAT_S = 0.5
 #: key suffixes whose counts the manager does not wait for when draining (they keep changing)
 _NOT_DRAINED = ("status/",)
@@ -340,6 +343,9 @@ def run_trial_distributed(mgr: ManagerNode, exp: ExperimentSpec, trial: TrialSpe
         rec.add_metadata("mwomr.experiment", {"name": exp.name, "source": exp.source,
                                               "raw_json": json.dumps(exp.raw, default=repr)})
         epoch = now_ns() if trial.mode != "realtime" else 0
+        # a node still 'done' or 'faulted' with this trial's name (a run whose manager died
+        # before its 'stop' arrived) would take the 'prepare' below for a repeat: reset it
+        mgr.send("stop", trial.name, reason="reset before prepare")
         if not mgr.wait_for(prepared, startup, abort=node_faults) and not faults:
             not_ready = [f"{n} ({st.state if (st := mgr.statuses.get(n)) else 'no status'})"
                          for n in nodes if not is_ready(n)]
@@ -596,11 +602,15 @@ def run_experiment_distributed(exp: ExperimentSpec, out_dir: str | os.PathLike[s
                            "them as separate processes")
     done = 0
     interrupted = False
-    with _sigterm_as_interrupt():
-        for robot, idxs in _groups(trials):
-            done, interrupted = _run_group(exp, trials, robot, idxs, out, user, mode, bar,
-                                           progress, results, paths, done, interrupted,
-                                           groups)
+    try:
+        with _sigterm_as_interrupt():
+            for robot, idxs in _groups(trials):
+                done, interrupted = _run_group(exp, trials, robot, idxs, out, user, mode, bar,
+                                               progress, results, paths, done, interrupted,
+                                               groups)
+    finally:
+        if user.rt_priority:  # the report and its figures are no real-time work
+            set_default_scheduling()
     return [r for r in results if r is not None], paths
 
 
@@ -651,7 +661,7 @@ def _run_group(exp: ExperimentSpec, trials: list[TrialSpec], robot: str, idxs: l
             mesh = loopback_mesh(["manager", *map(process_name, groups)], socket_dir=sockets)
             if user.secured:
                 mesh = _secure_mesh(mesh, user)
-            mesh = _with_rt_priority(mesh, user.rt_priority)  # the manager's too
+            mesh = _with_rt_priority(mesh, user.rt_priority)
             tfile = out / "logs" / f"{_safe(robot)}-trials.json"
             tfile.parent.mkdir(parents=True, exist_ok=True)
             tfile.write_text(json.dumps([trial_to_dict(trials[i]) for i in idxs],
@@ -662,11 +672,11 @@ def _run_group(exp: ExperimentSpec, trials: list[TrialSpec], robot: str, idxs: l
                                  connect=tuple(user.connect),
                                  multicast_scouting=False, tls_dir=user.tls_dir,
                                  tls_name=user.tls_name, mtls=user.mtls, acl=user.acl,
-                                 rt_priority=user.rt_priority)
+                                 rt_priority=recorder_rt_priority(user.rt_priority))
             procs = stack.enter_context(NodeProcesses(robot, tfile, mesh, out / "logs",
                                                       groups=groups))
         else:
-            zopts = user
+            zopts = dataclasses.replace(user, rt_priority=recorder_rt_priority(user.rt_priority))
         session = stack.enter_context(zopts.open())
         mgr = stack.enter_context(ManagerNode(session, robot))
         missing = _wait_alive(mgr, procs, startup)
@@ -768,8 +778,9 @@ def managed_nodes(exp: ExperimentSpec, robot: str, work_dir: Path,
                   ) -> Iterator[tuple[NodeProcesses, ZenohOptions]]:
     """Start the node processes for ``robot`` (tests, benches); yields them and the Zenoh
     options to join their mesh (Unix sockets in a directory removed at the end); with
-    ``rt_priority``, every process (the one opening the yielded options too) under
-    SCHED_FIFO at that priority."""
+    ``rt_priority``, the nodes under SCHED_FIFO at that priority and the process opening the
+    yielded options one below (:func:`~mwomr_hil.nodes.runtime.recorder_rt_priority`), as
+    ``run`` does."""
     groups = process_groups(compose)
     tfile = work_dir / f"{_safe(robot)}-trials.json"
     work_dir.mkdir(parents=True, exist_ok=True)
@@ -779,7 +790,8 @@ def managed_nodes(exp: ExperimentSpec, robot: str, work_dir: Path,
         mesh = _with_rt_priority(loopback_mesh(["manager", *map(process_name, groups)],
                                                socket_dir=sockets), rt_priority)
         with NodeProcesses(robot, tfile, mesh, work_dir, groups=groups) as procs:
-            yield procs, mesh["manager"]
+            yield procs, dataclasses.replace(mesh["manager"],
+                                             rt_priority=recorder_rt_priority(rt_priority))
 
 
 __all__ = ["ManagerError", "ManagerNode", "NodeProcesses", "ProgressBar", "check_versions",

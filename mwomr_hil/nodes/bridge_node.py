@@ -80,6 +80,8 @@ class BridgeNode(Node):
         self._io_stop = threading.Event()
         self._io: threading.Thread | None = None
         self._last_cmd: tuple[int, int, int] | None = None  # (seq, stamp ns, arrival ns)
+        #: why the bus I/O loop ended (None: running); every later trial faults on it
+        self._io_failed: str | None = None
         self._deadman_seen = 0
         self._faults_seen: tuple[str, ...] = ()
         #: sample stamp -> wall time its encoder message was published (command latency)
@@ -120,6 +122,7 @@ class BridgeNode(Node):
         except Exception as exc:  # never die silently: the node reports and stops
             self.logger.exception("bridge I/O loop failed")
             why = f"bridge I/O loop: {exc!r}"  # bound now: Python unbinds `exc` after the block
+            self._io_failed = why  # every later trial faults on it too (no bus I/O any more)
             self._post(lambda _: self.set_state("faulted", why))
 
     def _can_loop(self) -> None:
@@ -220,14 +223,22 @@ class BridgeNode(Node):
         if msg.command == "prepare":
             self.trial = msg.trial
             self._spec = self.trials.get(msg.trial)
-            self.set_state("ready")
+            self._ready_or_faulted("ready")
         elif msg.command == "start":  # (a bridge started after 'prepare' joins here)
             self.trial = msg.trial
             self._spec = self.trials.get(msg.trial)
-            self.set_state("running")
+            self._ready_or_faulted("running")
         elif msg.command == "stop" and msg.trial == self.trial:
             self._spec = None
             self.set_state("idle")
+
+    def _ready_or_faulted(self, state: str) -> None:
+        """``state``, unless the bus I/O has ended: then faulted with why, under the trial's
+        name (the manager ends that trial on it; a repeated prepare cannot hide it)."""
+        if self._io_failed is not None:
+            self.set_state("faulted", self._io_failed)
+        else:
+            self.set_state(state)
 
     def status_counters(self) -> dict[str, int]:
         """With --can-record: frames recorded, batches published, frames dropped."""

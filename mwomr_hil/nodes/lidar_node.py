@@ -175,6 +175,10 @@ def main(args: argparse.Namespace) -> int:
         return 2
     try:
         zopts = ZenohOptions.from_args(args)
+    except NodeError as exc:
+        print(f"mwomr-hil node lidar: {exc}", file=sys.stderr)
+        return 2
+    try:
         asm = ScanAssembler(beams=args.beams, mount_yaw=float(args.mount_yaw),
                             mount_xy=(float(args.mount_xy[0]), float(args.mount_xy[1])))
         driver = RplidarDriver(args.port, baudrate=getattr(args, "baudrate", None) or 115200,

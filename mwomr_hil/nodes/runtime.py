@@ -202,8 +202,14 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
 
 #: the highest SCHED_FIFO priority on Linux
 RT_PRIORITY_MAX = 99
-#: what :func:`set_realtime_priority` did in this process (None: not asked)
-_RT_RESULT: str | None = None
+#: what :func:`set_realtime_priority` did in this process: (priority asked, the result)
+_RT_RESULT: tuple[int, str] | None = None
+
+
+def recorder_rt_priority(priority: int) -> int:
+    """The manager's (the recorder's) priority in a run at ``--rt-priority priority``: one
+    below the nodes', so that logging yields to the control loop (0 stays 0, 1 stays 1)."""
+    return max(1, priority - 1) if priority else 0
 
 
 def set_realtime_priority(priority: int) -> str:
@@ -216,10 +222,10 @@ def set_realtime_priority(priority: int) -> str:
     Not permitted (no CAP_SYS_NICE, ``ulimit -r`` below ``priority``) or not supported: one
     warning on stderr naming the fix, and the process goes on under the default scheduling: a
     node that cannot get its priority still runs its trial (the deadline misses it then
-    reports say so). Idempotent per process."""
+    reports say so). Asked again for the same priority, it does nothing."""
     global _RT_RESULT
-    if _RT_RESULT is not None:
-        return _RT_RESULT
+    if _RT_RESULT is not None and _RT_RESULT[0] == priority:
+        return _RT_RESULT[1]
     try:
         param = os.sched_param(priority)
         os.sched_setscheduler(0, os.SCHED_FIFO, param)
@@ -233,8 +239,18 @@ def set_realtime_priority(priority: int) -> str:
               "running under the default scheduling. Allow it with CAP_SYS_NICE or an rtprio "
               f"limit of at least {priority} (`ulimit -r {priority}`, /etc/security/limits.conf; "
               "docs/deployment.md)", file=sys.stderr, flush=True)
-    _RT_RESULT = scheduling()
-    return _RT_RESULT
+    _RT_RESULT = (priority, scheduling())
+    return _RT_RESULT[1]
+
+
+def set_default_scheduling() -> None:
+    """The calling thread back to the OS's default scheduling (SCHED_OTHER): what the manager
+    does once its trials are over, so that the report and its figures do not run at
+    real-time priority. No-op where that is not supported."""
+    global _RT_RESULT
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        _RT_RESULT = None
 
 
 def scheduling(tid: int = 0) -> str:
@@ -252,12 +268,17 @@ def thread_scheduling(pid: int | None = None) -> Counter[str]:
     """How many threads of a process (default this one) run under each scheduling (Linux
     ``/proc/<pid>/task``): e.g. ``{"fifo:10": 23}``; empty where there is no /proc."""
     out: Counter[str] = Counter()
+    task = f"/proc/{pid or os.getpid()}/task"
     try:
-        tids = os.listdir(f"/proc/{pid or os.getpid()}/task")
+        tids = os.listdir(task)
     except OSError:
         return out
     for tid in tids:
-        out[scheduling(int(tid))] += 1
+        got = scheduling(int(tid))
+        # a thread that ended meanwhile (Zenoh's idle workers come and go) is skipped, also
+        # when its id already went to a thread of another process (pid_max may be 32768)
+        if got != "unknown" and os.path.exists(f"{task}/{tid}"):
+            out[got] += 1
     return out
 
 
