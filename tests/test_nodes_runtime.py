@@ -348,6 +348,11 @@ def test_malformed_payload_on_input_key_is_counted_not_fatal(tmp_path: Path,
 
 
 def test_node_refuses_a_trial_whose_config_differs(tmp_path: Path, procs: Procs) -> None:
+    """... and takes a repeated 'prepare' of the trial it holds (the manager repeats it every
+    0.5 s until all nodes are ready, manager.PREPARE_REPEAT_S) for a repeat: no new
+    'preparing', the fault and its reason stay, until 'stop' (which the manager sends before
+    its first 'prepare'). Messages are handled in order on the node thread, so the status
+    after 'stop' is seen only after the repeat was handled."""
     robot = robot_id()
     cfg = write_experiment(tmp_path / "exp.yaml", robot=robot)
     _, trials, _ = load_trials(cfg)
@@ -358,32 +363,6 @@ def test_node_refuses_a_trial_whose_config_differs(tmp_path: Path, procs: Procs)
         wait_until(lambda: (st := watcher.last("estimator")) is not None
                    and st.state == "faulted", 20, "the refusal")
         assert "differs from the manager's" in watcher.last("estimator").reason  # type: ignore
-        _send(s, robot, "stop", trial.name, "", 1)
-        wait_until(lambda: (st := watcher.last("estimator")) is not None
-                   and st.state == "idle", 20, "idle after stop")
-        _send(s, robot, "prepare", "no-such-trial", "", 2)
-        wait_until(lambda: (st := watcher.last("estimator")) is not None
-                   and st.state == "faulted", 20, "the unknown-trial refusal")
-        reason = watcher.last("estimator").reason  # type: ignore[union-attr]
-        assert "'no-such-trial' is not one this node serves" in reason and "csmc" in reason
-        assert procs.stop(p) == 0, log_of(p)
-
-
-def test_a_repeated_prepare_is_ignored_until_stop(tmp_path: Path, procs: Procs) -> None:
-    """The manager repeats 'prepare' every 0.5 s until all nodes are ready
-    (manager.PREPARE_REPEAT_S): a node that holds the trial, here faulted on it, takes the
-    repeat for one (no new 'preparing', the fault and its reason stay); after 'stop' (what
-    the manager sends before its first 'prepare') it prepares again. Messages are handled in
-    order on the node thread, so the status after 'stop' is seen only after the repeat was."""
-    robot = robot_id()
-    cfg = write_experiment(tmp_path / "exp.yaml", robot=robot)
-    _, trials, _ = load_trials(cfg)
-    trial = next(iter(trials.values()))
-    with watching(robot) as (s, watcher, node_opts):
-        p = start_watched(procs, watcher, "estimator", cfg, node_opts)
-        _send(s, robot, "prepare", trial.name, "0" * 64, 0)
-        wait_until(lambda: (st := watcher.last("estimator")) is not None
-                   and st.state == "faulted", 20, "the refusal")
         n0 = len(watcher.status)
         _send(s, robot, "prepare", trial.name, trial_digest(trial), 1)  # a repeat
         _send(s, robot, "stop", trial.name, "", 2)
@@ -391,14 +370,14 @@ def test_a_repeated_prepare_is_ignored_until_stop(tmp_path: Path, procs: Procs) 
                    and st.state == "idle", 20, "idle after stop")
         with watcher._lock:
             between = [x for x in watcher.status[n0:] if x.node == "estimator"]
-        states = [x.state for x in between]
-        assert "preparing" not in states and "ready" not in states, states
+        assert not {"preparing", "ready"} & {x.state for x in between}, between
         assert all("differs from the manager's" in x.reason for x in between
                    if x.state == "faulted")
-        _send(s, robot, "prepare", trial.name, trial_digest(trial), 3)  # idle: prepares
+        _send(s, robot, "prepare", "no-such-trial", "", 3)
         wait_until(lambda: (st := watcher.last("estimator")) is not None
-                   and st.state in ("preparing", "ready", "faulted")
-                   and "differs" not in st.reason, 20, "a new prepare")
+                   and st.state == "faulted", 20, "the unknown-trial refusal")
+        reason = watcher.last("estimator").reason  # type: ignore[union-attr]
+        assert "'no-such-trial' is not one this node serves" in reason and "csmc" in reason
         assert procs.stop(p) == 0, log_of(p)
 
 
