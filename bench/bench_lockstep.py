@@ -74,8 +74,11 @@ TWIN_BATCHED = (keys.APPLIED, keys.TRUTH, keys.TF)
 _COMMON = textwrap.dedent("""
     import os
     if int(os.environ.get("MWOMR_BENCH_FIFO", "0")):  # --rt-priority, before Zenoh's threads
-        os.sched_setscheduler(0, os.SCHED_FIFO,
-                              os.sched_param(int(os.environ["MWOMR_BENCH_FIFO"])))
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO,
+                                  os.sched_param(int(os.environ["MWOMR_BENCH_FIFO"])))
+        except OSError:  # not permitted: as the nodes, the default scheduling (they warn)
+            pass
     import json, sys, threading, time, zenoh
     from mwomr_hil.nodes.runtime import pin_thread_state
 

@@ -283,3 +283,19 @@ def test_hand_started_twin_takes_bus_options_without_backend(tmp_path) -> None:
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-2000:]
     assert "no_such_profile" in r.stderr
+
+
+def test_twin_behind_the_bridge_whose_firmware_ended_refuses_the_next_trial() -> None:
+    """The MCU emulator's firmware thread ran the trials; once it has ended (an exception,
+    logged and faulted), a later trial must fault at 'prepare' with that reason, not report
+    ready and stall (no thread would run it). The guard of prepare_trial, on a node object
+    whose thread has failed (no bus needed for the check)."""
+    from mwomr_hil.experiment.config import load_experiment
+    from mwomr_hil.nodes.mcu_emulator_node import McuEmulatorNode
+    node = McuEmulatorNode.__new__(McuEmulatorNode)
+    node._fw_failed = "MCU emulator loop: RuntimeError: bus gone"
+    trial = load_experiment(os.path.join(os.path.dirname(__file__), "..", "experiments",
+                                         "ci_smoke.yaml")).trials[0]
+    with pytest.raises(RuntimeError, match=r"MCU emulator loop: RuntimeError: bus gone "
+                                           r"\(restart this node\)"):
+        node.prepare_trial(trial)

@@ -392,3 +392,46 @@ def test_node_cli_bad_config_exits_2_with_a_message(tmp_path: Path) -> None:
                           str(cfg), "--trial", "nope"], capture_output=True, text=True,
                          timeout=60)
     assert out.returncode == 2 and "--trial 'nope'" in out.stderr and "csmc" in out.stderr
+
+
+def test_manager_begin_trial_forgets_a_queued_status_of_before(tmp_path: Path) -> None:
+    """A node left faulted on trial X by a dead manager publishes 'faulted X' every second;
+    one such status queued in the new manager's inbox before trial X starts must not end it
+    (its reset 'stop' is on the way): ManagerNode.begin_trial handles the queue, then forgets."""
+    import time
+
+    from mwomr_hil.experiment.manager import ManagerNode
+    robot = robot_id()
+    with linked_sessions() as (s1, s2), ManagerNode(s1, robot) as mgr:
+        stale = NodeStatus(timestamp=ns_to_time(1), seq=7, node="twin", state="faulted",
+                           trial="X", reason="an old fault", msgs_in={}, msgs_out={},
+                           decode_errors={}, deadline_misses=0)
+        key = keys.Keys(robot).key(keys.status("twin"))
+        deadline = time.monotonic() + 10  # a liveness bound (subscription matching)
+        while mgr._inbox.empty() and time.monotonic() < deadline:
+            s2.put(key, encode(stale))
+            time.sleep(0.05)
+        assert not mgr._inbox.empty()  # queued, not handled yet
+        mgr.begin_trial()
+        assert mgr.statuses == {} and mgr.lost == [] and mgr._inbox.empty()
+
+
+def test_default_scheduling_returns_every_thread(tmp_path: Path) -> None:
+    """set_default_scheduling (the manager after its trials) puts back every thread of the
+    process, not only the calling one: a thread started under SCHED_FIFO and numpy's pool."""
+    if not _fifo_allowed():
+        pytest.skip("this machine does not allow SCHED_FIFO (the warning path is tested above)")
+    code = ("import threading, numpy\n"
+            "from mwomr_hil.nodes import runtime as r\n"
+            "assert r.set_realtime_priority(2) == 'fifo:2'\n"
+            "ev = threading.Event(); t = threading.Thread(target=ev.wait); t.start()\n"
+            "a = dict(r.thread_scheduling())\n"
+            "r.set_default_scheduling()\n"
+            "b = dict(r.thread_scheduling())\n"
+            "ev.set(); t.join(); print(a, b)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    a, b = out.stdout.strip().split("} {")
+    assert "fifo:2" in a and "other" not in a, out.stdout
+    assert "fifo" not in b and "other" in b, out.stdout

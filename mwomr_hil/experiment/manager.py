@@ -101,6 +101,15 @@ class ManagerNode(Node):
     def on_status(self, msg: NodeStatus, arrival_ns: int) -> None:
         self.statuses[msg.node] = msg
 
+    def begin_trial(self) -> None:
+        """Forget the nodes' statuses and lost tokens, after handling what is queued: that
+        belongs to before the trial (a node's periodic 'faulted' of an earlier run of the
+        same trial name must not end this one: its reset 'stop' is on the way)."""
+        while self.spin_once(0):
+            pass
+        self.lost.clear()
+        self.statuses.clear()
+
     def on_alive(self, node: str, alive: bool) -> None:
         if not alive and node in NODE_NAMES:
             self.lost.append(node)
@@ -294,8 +303,7 @@ def run_trial_distributed(mgr: ManagerNode, exp: ExperimentSpec, trial: TrialSpe
     stall = timeout(trial, "stall_s")
     faults: list[str] = []
     events: list[str] = []
-    mgr.lost.clear()
-    mgr.statuses.clear()
+    mgr.begin_trial()
 
     nodes = trial_nodes(trial)
 
@@ -516,8 +524,8 @@ def _trial_metadata(exp: ExperimentSpec, trial: TrialSpec, epoch: int,
              "physics_rate_hz": trial.physics_rate_hz, "duration_s": trial.duration_s,
              "feedback": feedback_description(trial),
              "theta": "continuous (not wrapped); the error e3 is wrapped to (-pi, pi]",
-             # the manager's (the recorder's) scheduling: fifo:N under `run --rt-priority N`,
-             # which managed nodes get too; external nodes say theirs in "hosts"
+             # the manager's (the recorder's) scheduling: fifo:N-1 under `run --rt-priority
+             # N` (managed nodes get N); external nodes say theirs in "hosts"
              "scheduling": scheduling()}
     if hosts:
         extra["hosts"] = hosts

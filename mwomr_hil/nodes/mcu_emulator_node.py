@@ -97,6 +97,8 @@ class McuEmulatorNode(TrialNode):
         self._zero_seen = 0
         self._bridge_cmd = bridge_cmd
         self._bridge_proc: subprocess.Popen[bytes] | None = None
+        #: why the firmware thread ended (None: running); every later trial faults on it
+        self._fw_failed: str | None = None
         self._k = 0
         self._epoch_run = 0
 
@@ -142,6 +144,8 @@ class McuEmulatorNode(TrialNode):
     def prepare_trial(self, trial: TrialSpec) -> None:
         from ..experiment.runner import build_twin
         from .placeholder import make_sensors
+        if self._fw_failed is not None:  # the firmware thread is gone: nothing would run
+            raise RuntimeError(f"{self._fw_failed} (restart this node)")
         period = trial.control_period_ns
         if period % 1000:
             raise ValueError(f"control period {period} ns is not a whole number of "
@@ -209,6 +213,7 @@ class McuEmulatorNode(TrialNode):
         except Exception as exc:
             self.logger.exception("MCU firmware loop failed")
             why = f"MCU emulator loop: {type(exc).__name__}: {exc}"  # `exc` ends with the block
+            self._fw_failed = why  # no later trial can run either: prepare_trial says why
             self._post(lambda: self.fault(why))
 
     def _report_zero(self) -> None:

@@ -244,12 +244,17 @@ def set_realtime_priority(priority: int) -> str:
 
 
 def set_default_scheduling() -> None:
-    """The calling thread back to the OS's default scheduling (SCHED_OTHER): what the manager
-    does once its trials are over, so that the report and its figures do not run at
-    real-time priority. No-op where that is not supported."""
+    """Every thread of this process back to the OS's default scheduling (SCHED_OTHER): what
+    the manager does once its trials are over, so that the report and its figures (numpy's
+    pool, Zenoh's threads that outlive the session) do not run at real-time priority.
+    No-op where that is not supported."""
     global _RT_RESULT
     with contextlib.suppress(OSError, AttributeError):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        param = os.sched_param(0)
+        os.sched_setscheduler(0, os.SCHED_OTHER, param)
+        for tid in os.listdir("/proc/self/task"):
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(int(tid), os.SCHED_OTHER, param)
         _RT_RESULT = None
 
 
