@@ -680,7 +680,7 @@ def _run_group(exp: ExperimentSpec, trials: list[TrialSpec], robot: str, idxs: l
                                  connect=tuple(user.connect),
                                  multicast_scouting=False, tls_dir=user.tls_dir,
                                  tls_name=user.tls_name, mtls=user.mtls, acl=user.acl,
-                                 rt_priority=recorder_rt_priority(user.rt_priority))
+                                 rt_priority=m.rt_priority)
             procs = stack.enter_context(NodeProcesses(robot, tfile, mesh, out / "logs",
                                                       groups=groups))
         else:
@@ -774,10 +774,13 @@ def _secure_mesh(mesh: dict[str, ZenohOptions], user: ZenohOptions
 
 def _with_rt_priority(mesh: dict[str, ZenohOptions], rt_priority: int
                       ) -> dict[str, ZenohOptions]:
-    """Every process of a managed run at the run's ``--rt-priority`` (0: unchanged)."""
+    """The processes of a managed run at the run's ``--rt-priority`` (0: unchanged): the
+    nodes at it, the manager (the recorder) one below (:func:`recorder_rt_priority`)."""
     if not rt_priority:
         return mesh
-    return {n: dataclasses.replace(o, rt_priority=rt_priority) for n, o in mesh.items()}
+    return {n: dataclasses.replace(o, rt_priority=recorder_rt_priority(rt_priority)
+                                   if n == "manager" else rt_priority)
+            for n, o in mesh.items()}
 
 
 @contextlib.contextmanager
@@ -798,8 +801,7 @@ def managed_nodes(exp: ExperimentSpec, robot: str, work_dir: Path,
         mesh = _with_rt_priority(loopback_mesh(["manager", *map(process_name, groups)],
                                                socket_dir=sockets), rt_priority)
         with NodeProcesses(robot, tfile, mesh, work_dir, groups=groups) as procs:
-            yield procs, dataclasses.replace(mesh["manager"],
-                                             rt_priority=recorder_rt_priority(rt_priority))
+            yield procs, mesh["manager"]
 
 
 __all__ = ["ManagerError", "ManagerNode", "NodeProcesses", "ProgressBar", "check_versions",

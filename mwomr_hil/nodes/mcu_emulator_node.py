@@ -328,8 +328,8 @@ def bridge_zenoh_options(zopts: ZenohOptions) -> ZenohOptions:
     the command line or in the ``--zenoh-config`` file, and listens on an OS-chosen port
     (Zenoh's peer default; ``tls/`` under TLS), never on this process's own. It has this
     process's security: the same ``--zenoh-config`` file, TLS identity, ``--no-mtls`` and
-    ``--acl``, and its ``--rt-priority``. The identity is the twin's: the access-control policy gives ``twin`` every key
-    the bridge puts (sensors/**, cmd/applied, clock; status, log and sync are open), so the
+    ``--acl``, and its ``--rt-priority``. The identity is the twin's: the access-control
+    policy gives ``twin`` every key the bridge puts (sensors/**, cmd/applied, clock; status, log and sync are open), so the
     plant's host needs no ``bridge`` certificate (that one stays with the robot's bridge).
 
     Raises NodeError when there is nothing to dial (Zenoh's defaults: no endpoints, this
