@@ -435,3 +435,29 @@ def test_default_scheduling_returns_every_thread(tmp_path: Path) -> None:
     a, b = out.stdout.strip().split("} {")
     assert "fifo:2" in a and "other" not in a, out.stdout
     assert "fifo" not in b and "other" in b, out.stdout
+
+
+def test_manager_counts_a_fault_without_an_earlier_state_only_after_the_grace() -> None:
+    """After begin_trial, a node's 'faulted' with no other state of it before may be stale:
+    sent before the node took the trial's reset 'stop' (it answers that with 'idle'). It
+    counts only ManagerNode.STALE_FAULT_S (1.5 s) after the start of the trial; a fault that
+    follows another state of the node (it prepared, then faulted) counts at once."""
+    from mwomr_hil.experiment.manager import ManagerNode
+
+    def status(node: str, state: str, reason: str = "") -> NodeStatus:
+        return NodeStatus(timestamp=ns_to_time(1), seq=0, node=node,
+                          state=state,  # type: ignore[arg-type]
+                          trial="X", reason=reason, msgs_in={}, msgs_out={},
+                          decode_errors={}, deadline_misses=0)
+    with isolated().open() as s, ManagerNode(s, robot_id()) as mgr:
+        mgr.begin_trial()
+        t0 = mgr._began
+        mgr.on_status(status("twin", "faulted", "old"), 0)  # in flight from before the reset
+        assert mgr.fault_of("twin", "X", now=t0 + 0.1) is None
+        assert mgr.fault_of("twin", "X", now=t0 + 1.6) == "old"  # no answer: it stands
+        mgr.on_status(status("twin", "idle"), 0)  # the node took the reset
+        mgr.on_status(status("twin", "faulted", "new"), 0)  # a fault of this trial
+        assert mgr.fault_of("twin", "X", now=t0 + 0.1) == "new"
+        assert mgr.fault_of("twin", "Y", now=t0 + 9) is None  # another trial's name
+        mgr.begin_trial()  # the next trial forgets both
+        assert mgr.fault_of("twin", "X", now=mgr._began + 9) is None

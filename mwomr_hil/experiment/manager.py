@@ -93,13 +93,23 @@ class ManagerNode(Node):
     SUBSCRIBES: ClassVar[dict[str, str]] = {keys.STATUS + "/*": "on_status"}
     PUBLISHES = (keys.TRIAL_CONTROL,)
 
+    #: a 'faulted' status that no other state of its node preceded since :meth:`begin_trial`
+    #: counts only this long after it [s]: it may be a stale one, sent before the node took
+    #: the trial's reset 'stop' (which it answers with 'idle'; the periodic status is 1 s)
+    STALE_FAULT_S = 1.5
+
     def __init__(self, session: Any, robot: str, **kw: Any) -> None:
         super().__init__(session, robot, **kw)
         self.statuses: dict[str, NodeStatus] = {}
         self.lost: list[str] = []
+        #: nodes heard in a state other than 'faulted' since begin_trial
+        self._heard_ok: set[str] = set()
+        self._began = time.monotonic()
 
     def on_status(self, msg: NodeStatus, arrival_ns: int) -> None:
         self.statuses[msg.node] = msg
+        if msg.state != "faulted":
+            self._heard_ok.add(msg.node)
 
     def begin_trial(self) -> None:
         """Forget the nodes' statuses and lost tokens, after handling what is queued: that
@@ -109,6 +119,21 @@ class ManagerNode(Node):
             pass
         self.lost.clear()
         self.statuses.clear()
+        self._heard_ok.clear()
+        self._began = time.monotonic()
+
+    def fault_of(self, node: str, trial: str, now: float | None = None) -> str | None:
+        """The reason ``node`` reports being faulted on ``trial``, or None. A 'faulted' with
+        no other state of the node before it since :meth:`begin_trial` counts only after
+        :attr:`STALE_FAULT_S` (it may still be in flight from before the reset 'stop'; a
+        node that refuses the trial outright is reported that much later)."""
+        st = self.statuses.get(node)
+        if st is None or st.trial != trial or st.state != "faulted":
+            return None
+        if node not in self._heard_ok and \
+                (time.monotonic() if now is None else now) - self._began < self.STALE_FAULT_S:
+            return None
+        return st.reason
 
     def on_alive(self, node: str, alive: bool) -> None:
         if not alive and node in NODE_NAMES:
@@ -309,9 +334,9 @@ def run_trial_distributed(mgr: ManagerNode, exp: ExperimentSpec, trial: TrialSpe
 
     def node_faults() -> bool:
         for n in nodes:
-            st = mgr.statuses.get(n)
-            if st is not None and st.trial == trial.name and st.state == "faulted":
-                msg = f"{n}: {st.reason}"
+            reason = mgr.fault_of(n, trial.name)
+            if reason is not None:
+                msg = f"{n}: {reason}"
                 if msg not in faults:
                     faults.append(msg)
         for n in mgr.lost:
