@@ -72,15 +72,10 @@ TWIN_KEYS = (keys.ENCODERS, keys.IMU, keys.POSE_SENSOR, keys.LIDAR, keys.CLOCK, 
 TWIN_BATCHED = (keys.APPLIED, keys.TRUTH, keys.TF)
 
 _COMMON = textwrap.dedent("""
-    import os
-    if int(os.environ.get("MWOMR_BENCH_FIFO", "0")):  # --rt-priority, before Zenoh's threads
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO,
-                                  os.sched_param(int(os.environ["MWOMR_BENCH_FIFO"])))
-        except OSError:  # not permitted: as the nodes, the default scheduling (they warn)
-            pass
-    import json, sys, threading, time, zenoh
-    from mwomr_hil.nodes.runtime import pin_thread_state
+    import json, os, sys, threading, time, zenoh
+    from mwomr_hil.nodes.runtime import pin_thread_state, set_realtime_priority
+    if int(os.environ.get("MWOMR_BENCH_FIFO", "0")):  # --rt-priority, as the nodes get it
+        set_realtime_priority(int(os.environ["MWOMR_BENCH_FIFO"]))
 
     def session(me, mesh):  # mesh: {name: [listen, connect]} (nodes.runtime.loopback_mesh)
         c = zenoh.Config()

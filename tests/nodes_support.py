@@ -126,6 +126,15 @@ def log_of(p: subprocess.Popen[bytes]) -> str:
     return Path(p.log_path).read_text(errors="replace")  # type: ignore[attr-defined]
 
 
+def fifo_allowed() -> bool:
+    """Whether this machine lets a process switch to SCHED_FIFO (tried in a child, so this
+    test process keeps its scheduling): the ``--rt-priority`` tests check the real switch
+    where it is allowed and the warning where it is not."""
+    r = subprocess.run([sys.executable, "-c", "import os; os.sched_setscheduler(0, "
+                        "os.SCHED_FIFO, os.sched_param(1))"], capture_output=True)
+    return r.returncode == 0
+
+
 def wait_until(cond: Callable[[], bool], timeout_s: float, what: str,
                step_s: float = 0.02) -> None:
     """Poll ``cond`` (a liveness wait, not a timing assertion: fails only on a hang)."""

@@ -39,8 +39,8 @@ from mwomr_hil.nodes.controller import ControllerNode
 from mwomr_hil.nodes.runtime import unix_socket_dir
 from mwomr_hil.nodes.trials import load_trials
 
-from nodes_support import (Procs, endpoint, isolated, log_of, pid_alive, robot_id, wait_until,
-                           write_experiment)
+from nodes_support import (Procs, endpoint, fifo_allowed, isolated, log_of, pid_alive, robot_id,
+                           wait_until, write_experiment)
 
 ROOT = Path(__file__).resolve().parents[1]
 LEMNISCATE = ROOT / "experiments" / "paper_lemniscate.yaml"
@@ -334,8 +334,7 @@ def test_run_with_rt_priority_gives_every_process_it_and_the_same_floats(tmp_pat
                         str(tmp_path / "out"), "--no-figures", "--rt-priority", "2"],
                        capture_output=True, text=True, timeout=300)  # a liveness bound
     assert r.returncode == 0, r.stderr
-    allowed = subprocess.run([sys.executable, "-c", "import os; os.sched_setscheduler(0, "
-                              "os.SCHED_FIFO, os.sched_param(1))"]).returncode == 0
+    allowed = fifo_allowed()
     for n in NODE_NAMES:
         log = (tmp_path / "out" / "logs" / f"{robot}-{n}.log").read_text()
         if allowed:

@@ -29,8 +29,8 @@ from mwomr_hil.nodes.runtime import (OWNER_FILE, UNIX_PATH_MAX, Node, NodeError,
                                      unix_socket_dir)
 from mwomr_hil.nodes.trials import load_trials, trial_digest
 
-from nodes_support import (Procs, endpoint, isolated, linked_sessions, log_of, robot_id,
-                           wait_until, write_experiment)
+from nodes_support import (Procs, endpoint, fifo_allowed, isolated, linked_sessions, log_of,
+                           robot_id, wait_until, write_experiment)
 
 GARBAGE = [
     b"not json at all",  # not JSON
@@ -158,13 +158,6 @@ def test_rt_priority_not_permitted_warns_once_and_goes_on(monkeypatch: pytest.Mo
     assert "ulimit -r 7" in err and "CAP_SYS_NICE" in err
 
 
-def _fifo_allowed() -> bool:
-    """Whether this machine lets a process switch to SCHED_FIFO (tried in a child)."""
-    r = subprocess.run([sys.executable, "-c", "import os; os.sched_setscheduler(0, "
-                        "os.SCHED_FIFO, os.sched_param(1))"], capture_output=True)
-    return r.returncode == 0
-
-
 def test_node_process_runs_every_thread_at_its_rt_priority(tmp_path: Path,
                                                           procs: Procs) -> None:
     """``--rt-priority 3``: every thread of the node process (the Zenoh runtime's, the node
@@ -179,7 +172,7 @@ def test_node_process_runs_every_thread_at_its_rt_priority(tmp_path: Path,
         p = start_watched(procs, watcher, "controller", cfg, opts)
         wait_until(lambda: watcher.last("controller") is not None, 10, "its status")
         threads = thread_scheduling(p.pid)
-        if _fifo_allowed():
+        if fifo_allowed():
             assert set(threads) == {"fifo:3"} and threads["fifo:3"] >= 3, threads
             wait_until(lambda: "threads by scheduling" in log_of(p), 10, "its log line")
             assert "--rt-priority 3: threads by scheduling fifo:3 " in log_of(p), log_of(p)
@@ -419,7 +412,7 @@ def test_manager_begin_trial_forgets_a_queued_status_of_before(tmp_path: Path) -
 def test_default_scheduling_returns_every_thread(tmp_path: Path) -> None:
     """set_default_scheduling (the manager after its trials) puts back every thread of the
     process, not only the calling one: a thread started under SCHED_FIFO and numpy's pool."""
-    if not _fifo_allowed():
+    if not fifo_allowed():
         pytest.skip("this machine does not allow SCHED_FIFO (the warning path is tested above)")
     code = ("import threading, numpy\n"
             "from mwomr_hil.nodes import runtime as r\n"

@@ -227,12 +227,7 @@ def set_realtime_priority(priority: int) -> str:
     if _RT_RESULT is not None and _RT_RESULT[0] == priority:
         return _RT_RESULT[1]
     try:
-        param = os.sched_param(priority)
-        os.sched_setscheduler(0, os.SCHED_FIFO, param)
-        with contextlib.suppress(OSError):
-            for tid in os.listdir("/proc/self/task"):
-                with contextlib.suppress(OSError):  # (a thread that just ended)
-                    os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
+        _set_every_thread(os.SCHED_FIFO, priority)
     except (OSError, AttributeError) as exc:  # AttributeError: no sched_* (not Linux)
         why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
         print(f"mwomr-hil: --rt-priority {priority}: cannot switch to SCHED_FIFO ({why}); "
@@ -250,12 +245,19 @@ def set_default_scheduling() -> None:
     No-op where that is not supported."""
     global _RT_RESULT
     with contextlib.suppress(OSError, AttributeError):
-        param = os.sched_param(0)
-        os.sched_setscheduler(0, os.SCHED_OTHER, param)
+        _set_every_thread(os.SCHED_OTHER, 0)
+        _RT_RESULT = None
+
+
+def _set_every_thread(policy: int, priority: int) -> None:
+    """``policy`` at ``priority`` for the calling thread (raises OSError if refused), then
+    for every other thread of this process (one that ended meanwhile is skipped)."""
+    param = os.sched_param(priority)
+    os.sched_setscheduler(0, policy, param)
+    with contextlib.suppress(OSError):
         for tid in os.listdir("/proc/self/task"):
             with contextlib.suppress(OSError):
-                os.sched_setscheduler(int(tid), os.SCHED_OTHER, param)
-        _RT_RESULT = None
+                os.sched_setscheduler(int(tid), policy, param)
 
 
 def scheduling(tid: int = 0) -> str:
