@@ -75,6 +75,9 @@ def test_plugin_matches_direct_front_end_exactly() -> None:
         o = ctrl.step(t * 1e-9, a.pose, a.velocity, tr.trajectory.sample(t * 1e-9))
         twin.step(o.u, ts)
     assert n_early == tr.n_steps - 1  # all but step 0 (the first fix)
+    # every fused update but the first started from the prediction computed ahead
+    # (Ekf.prefetch after the step, prepare_odom_gyro on the encoders): 299 of 300 steps
+    assert plugin.est.ekf.prefetch_hits == tr.n_steps - 1
     h = plugin.health()
     assert h["pose.accepted"] == 30 and h["pose_sensor.ignored"] == tr.n_steps
     d = plugin.describe()

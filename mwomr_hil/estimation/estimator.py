@@ -416,6 +416,9 @@ class EkfEstimator:
         self.counters: Counter[str] = Counter()
         self.last_fit: ScanFit | None = None
         self._enc_prev: tuple[int, np.ndarray] | None = None
+        #: [ns] the stamp the next encoder sample's odometry will likely have (the last one's
+        #: plus its interval), for :meth:`prefetch`; None: not known yet
+        self._odom_next: int | None = None
         self._enc_last_t: int | None = None
         self._imu_last_t: int | None = None
         self._scan_last_t: int | None = None
@@ -429,6 +432,9 @@ class EkfEstimator:
         self.gyro_delay_ns = int(round((0.5 / imu_rate_hz if d is None else d) * 1e9))
         #: a measurement waiting for its partner of the same stamp (odometry <-> gyro)
         self._pending: tuple[str, int, Any, Any] | None = None
+        #: the waiting odometry's R, the gyro variance and the fused R the filter computed
+        #: ahead with (Ekf.prepare_odom_gyro)
+        self._prepared: tuple[Any, float, np.ndarray] | None = None
         self._t0 = 0  # [ns] the filter's start
         #: suspect odometry awaiting the gyro check: stamp -> (yaw rate, its variance)
         self._suspects: dict[int, tuple[float, float]] = {}
@@ -459,12 +465,14 @@ class EkfEstimator:
         self._t0 = int(t0_ns)
         self.counters.clear()
         self._enc_prev = None
+        self._odom_next = None
         self._enc_last_t = self._imu_last_t = self._scan_last_t = self._fix_last_t = None
         self._beams = self.cfg.lidar.beams
         self.last_fit = None
         self._odom_rows = tuple(ODOM_ROWS.index(f) for f in self.cfg.odom.fuse)
         self._gyro_R = np.array([[self.cfg.gyro.sigma ** 2]])
         self._pending = None
+        self._prepared = None
         self._suspects = {}
         self._last_gyro = None
 
@@ -516,6 +524,7 @@ class EkfEstimator:
                      (c4 - p4) * q / dt]  # [rad/s] interval mean
             quant_var = (q / dt) ** 2 / 6.0  # two truncations, each uniform on [0, q)
             stamp = t_ns - (t_ns - prev[0]) // 2 if cfg.stamp == "midpoint" else t_ns
+            self._odom_next = stamp + (t_ns - prev[0])
         elif omega is not None:
             try:
                 speed = [float(v) for v in omega]
@@ -525,6 +534,8 @@ class EkfEstimator:
                 return self._bad(src, "shape")
             if not all(map(isf, speed)):
                 return self._bad(src, "non_finite")
+            if self._enc_last_t is not None:
+                self._odom_next = t_ns + (t_ns - self._enc_last_t)
             self._enc_last_t = t_ns
             quant_var = 0.0
             stamp = t_ns
@@ -581,6 +592,10 @@ class EkfEstimator:
         other = self.cfg.gyro if kind == "odom" else self.cfg.odom
         if other.enabled:
             self._pending = (kind, stamp, z, R)
+            if kind == "odom" and len(z) == 3:  # its gyro partner comes next, usually
+                Rf = self._fused_R(R, self._gyro_var)
+                self._prepared = (R, self._gyro_var, Rf)
+                self.ekf.prepare_odom_gyro(stamp, Rf)
             return True
         return self._submit_one((kind, stamp, z, R))
 
@@ -644,15 +659,24 @@ class EkfEstimator:
         return self.ekf._submit("gyro", stamp, np.array([z]), self._gyro_R, (0,),
                                 self.cfg.gyro.gate_probability, "gyro").accepted
 
+    @staticmethod
+    def _fused_R(R: list[list[float]], var: float) -> np.ndarray:
+        """``blockdiag(R_odom, r_g)`` of a fused odometry + gyro update (for three odometry
+        rows from a flat tuple: the cheapest array)."""
+        if len(R) == 3:
+            (a, b, c), (d, e, f), (g, h, i) = R
+            return np.array((a, b, c, 0.0, d, e, f, 0.0, g, h, i, 0.0, 0.0, 0.0, 0.0,
+                             var)).reshape(4, 4)
+        return np.array([row + [0.0] for row in R] + [[0.0] * len(R) + [var]])
+
     def _submit_odom_gyro(self, stamp: int, odom: tuple[list, list],
                           gyro: tuple[float, float]) -> bool:
         z, R = odom
-        if len(z) == 3:  # R = blockdiag(R_odom, r_g), from a flat tuple (the cheapest array)
-            (a, b, c), (d, e, f), (g, h, i) = R
-            Rf = np.array((a, b, c, 0.0, d, e, f, 0.0, g, h, i, 0.0, 0.0, 0.0, 0.0,
-                           gyro[1])).reshape(4, 4)
+        prep, self._prepared = self._prepared, None
+        if prep is not None and prep[0] is R and prep[1] == gyro[1]:
+            Rf = prep[2]  # the very R the filter computed ahead with (_ready)
         else:
-            Rf = np.array([row + [0.0] for row in R] + [[0.0] * len(z) + [gyro[1]]])
+            Rf = self._fused_R(R, gyro[1])
         return self.ekf._submit("odom_gyro", stamp, z + [gyro[0]], Rf,
                                 self._odom_rows, self.cfg.odom.gate_probability, "odom",
                                 self.cfg.gyro.gate_probability, "gyro").accepted
@@ -787,6 +811,15 @@ class EkfEstimator:
         ct, st = math.cos(float(pose[2])), math.sin(float(pose[2]))
         self.counters["lidar.deskewed"] += 1
         return (ct * vx + st * vy, -st * vx + ct * vy, float(w), period, self._scan_dir)
+
+    def prefetch(self) -> None:
+        """Let the filter compute ahead the measurement-independent part of the next fused
+        odometry + gyro update (:meth:`Ekf.prefetch`), at the stamp the next encoder sample
+        will likely have; the same floats whether or not that guess is right. Called when a
+        step's estimate is out (:meth:`EkfPlugin.after_step`)."""
+        if self._odom_next is not None and self.cfg.odom.enabled and self.cfg.gyro.enabled \
+                and self._pending is None and len(self._odom_rows) == 3:
+            self.ekf.prefetch(self._odom_next)
 
     # ---------------------------------------------------------------- output
     def estimate(self, t_ns: int) -> Estimate:

@@ -8,6 +8,7 @@ unchanged (:mod:`mwomr_hil.msgs.codec`).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -84,12 +85,18 @@ def message_to_sample(msg: object, epoch_ns: int) -> Sample | None:
     return None
 
 
+def _floats(v: Any) -> list[float]:
+    """A float array (any shape, row-major) or sequence as a list of Python floats (the same
+    values; ``tolist`` is a few times cheaper than converting element by element)."""
+    return np.asarray(v, dtype=float).ravel().tolist()
+
+
 def estimate_to_message(est: Estimate, epoch_ns: int, estimator: str) -> PoseEstimate:
-    x, y, th = (float(v) for v in est.pose)
-    cov = None if est.covariance is None else [float(v) for v in est.covariance.reshape(-1)]
+    x, y, th = _floats(est.pose)
+    cov = None if est.covariance is None else _floats(est.covariance)
     return PoseEstimate(timestamp=ns_to_time(epoch_ns + est.t_ns), frame_id=WORLD,
                         pose=pose3(x, y, th), seq=0, theta=th,
-                        velocity=[float(v) for v in est.velocity], covariance=cov,
+                        velocity=_floats(est.velocity), covariance=cov,
                         estimator=estimator)
 
 
