@@ -498,6 +498,25 @@ class Ekf:
             return pre
         return None
 
+    def ahead_valid(self, stamp: int) -> bool:
+        """Whether what was computed ahead for an update at ``stamp`` is still valid."""
+        return self._ahead(stamp) is not None
+
+    def predicted_body_velocity(self, t_ns: int) -> tuple[float, float, float]:
+        """The odometry's ``h(X)`` (Eqs. 2-3 inverted: body velocity ``[xdot_b, ydot_b,
+        thetadot]``) at the filter's prediction to ``t_ns`` (its current state for a time not
+        after the filter's): the same floats as the update at ``t_ns`` would compute, from
+        what :meth:`prefetch` computed if it is still valid."""
+        pre = self._ahead(t_ns)
+        if pre is not None:
+            return pre.prior[3], pre.prior[4], pre.prior[5]
+        x, t = self.x, self.t_ns
+        if t is not None and t_ns > t:
+            x = self._FQ(int(t_ns) - t)[0].dot(x)  # what _propagate computes
+        th, vx, vy, w = x[2:6].tolist()
+        c, s = math.cos(th), math.sin(th)
+        return c * vx + s * vy, -s * vx + c * vy, w
+
     def prepare_odom_gyro(self, t_ns: int, R: np.ndarray) -> None:
         """The odometry of the next full odom_gyro update (stamp ``t_ns``, its 4 x 4 R) is
         in and its gyro sample is not yet: compute ahead, on top of :meth:`prefetch`, what

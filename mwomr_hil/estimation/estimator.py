@@ -417,8 +417,13 @@ class EkfEstimator:
         self.last_fit: ScanFit | None = None
         self._enc_prev: tuple[int, np.ndarray] | None = None
         #: [ns] the stamp the next encoder sample's odometry will likely have (the last one's
-        #: plus its interval), for :meth:`prefetch`; None: not known yet
+        #: plus its interval), and its quantisation variance [rad^2/s^2] (the same interval),
+        #: for :meth:`prefetch`; None: not known yet
         self._odom_next: int | None = None
+        self._quant_next = 0.0
+        #: what prefetch computed for that sample: (stamp, quantisation variance, wheel
+        #: variances, R of the body velocity)
+        self._pred: tuple[int, float, list[float], list[list[float]]] | None = None
         self._enc_last_t: int | None = None
         self._imu_last_t: int | None = None
         self._scan_last_t: int | None = None
@@ -466,6 +471,8 @@ class EkfEstimator:
         self.counters.clear()
         self._enc_prev = None
         self._odom_next = None
+        self._quant_next = 0.0
+        self._pred = None
         self._enc_last_t = self._imu_last_t = self._scan_last_t = self._fix_last_t = None
         self._beams = self.cfg.lidar.beams
         self.last_fit = None
@@ -524,7 +531,7 @@ class EkfEstimator:
                      (c4 - p4) * q / dt]  # [rad/s] interval mean
             quant_var = (q / dt) ** 2 / 6.0  # two truncations, each uniform on [0, q)
             stamp = t_ns - (t_ns - prev[0]) // 2 if cfg.stamp == "midpoint" else t_ns
-            self._odom_next = stamp + (t_ns - prev[0])
+            self._odom_next, self._quant_next = stamp + (t_ns - prev[0]), quant_var
         elif omega is not None:
             try:
                 speed = [float(v) for v in omega]
@@ -535,7 +542,7 @@ class EkfEstimator:
             if not all(map(isf, speed)):
                 return self._bad(src, "non_finite")
             if self._enc_last_t is not None:
-                self._odom_next = t_ns + (t_ns - self._enc_last_t)
+                self._odom_next, self._quant_next = t_ns + (t_ns - self._enc_last_t), 0.0
             self._enc_last_t = t_ns
             quant_var = 0.0
             stamp = t_ns
@@ -543,10 +550,13 @@ class EkfEstimator:
             return self._bad(src, "empty")
         if max(map(abs, speed)) > cfg.max_wheel_speed:
             return self._bad(src, "implausible_speed")
-        ss, sr = cfg.speed_sigma, cfg.speed_sigma_rel
-        w1, w2, w3, w4 = speed
-        var = [quant_var + (ss + sr * abs(w1)) ** 2, quant_var + (ss + sr * abs(w2)) ** 2,
-               quant_var + (ss + sr * abs(w3)) ** 2, quant_var + (ss + sr * abs(w4)) ** 2]
+        pred, self._pred = self._pred, None
+        R = None
+        if pred is not None and pred[0] == stamp and pred[1] == quant_var and \
+                self.ekf.ahead_valid(stamp):
+            var, R = pred[2], pred[3]  # computed ahead (prefetch), the same floats
+        else:
+            var = self._wheel_var(self.ekf.predicted_body_velocity(stamp), quant_var)
         g = cfg.consistency_gate
         suspect = False
         if g > 0.0:  # the redundant wheel equation (see OdomFusion.consistency_gate)
@@ -554,7 +564,9 @@ class EkfEstimator:
             suspect = r * r > g * g * (var[0] + var[1] + var[2] + var[3])
             if suspect:
                 self.counters["encoders.suspect"] += 1
-        z, R = self._odom_from_speeds(speed, var)
+        z = self._odom_z(speed)
+        if R is None:
+            R = self._odom_R(var)
         if suspect:  # its yaw rate, variance and speeds, for the gyro check (_odom_decision)
             if len(self._suspects) >= 8:
                 del self._suspects[min(self._suspects)]
@@ -592,10 +604,6 @@ class EkfEstimator:
         other = self.cfg.gyro if kind == "odom" else self.cfg.odom
         if other.enabled:
             self._pending = (kind, stamp, z, R)
-            if kind == "odom" and len(z) == 3:  # its gyro partner comes next, usually
-                Rf = self._fused_R(R, self._gyro_var)
-                self._prepared = (R, self._gyro_var, Rf)
-                self.ekf.prepare_odom_gyro(stamp, Rf)
             return True
         return self._submit_one((kind, stamp, z, R))
 
@@ -681,14 +689,34 @@ class EkfEstimator:
                                 self._odom_rows, self.cfg.odom.gate_probability, "odom",
                                 self.cfg.gyro.gate_probability, "gyro").accepted
 
-    def _odom_from_speeds(self, w: list[float], var: list[float]
-                          ) -> tuple[list[float], list[list[float]]]:
+    def _odom_z(self, w: list[float]) -> list[float]:
         """Eq. (1), ``[xdot_b, ydot_b, thetadot] = (R/4) [[-1, 1, -1, 1], [1, 1, 1, 1],
-        [1, -1, -1, 1]/(L+W)] w``, and its covariance ``J diag(var) J^T``, in floats."""
+        [1, -1, -1, 1]/(L+W)] w``, in floats."""
         r4, lw = self._r4, self._lw
         w1, w2, w3, w4 = w
-        z = [r4 * (-w1 + w2 - w3 + w4), r4 * (w1 + w2 + w3 + w4),
-             r4 * (w1 - w2 - w3 + w4) / lw]
+        return [r4 * (-w1 + w2 - w3 + w4), r4 * (w1 + w2 + w3 + w4),
+                r4 * (w1 - w2 - w3 + w4) / lw]
+
+    def _wheel_var(self, body: tuple[float, float, float], quant_var: float) -> list[float]:
+        """Per-wheel speed variances [rad^2/s^2] of an encoder sample: its quantisation
+        variance plus ``(speed_sigma + speed_sigma_rel |w_i|)^2``, with ``w_i`` the wheel
+        speeds of the filter's *predicted* body velocity ``body`` (the inverse of Eq. 1,
+        ``w = (1/R) [[-1, 1, L+W], [1, 1, -(L+W)], [-1, 1, -(L+W)], [1, 1, L+W]] v_b``),
+        not of the measured ones: R is then known before the sample (the filter computes
+        the update's gain ahead, :meth:`prefetch`) and does not grow with the sample's own
+        noise (a variance from the measured speed would weight the readings that happen to
+        be high less than those that happen to be low)."""
+        vxb, vyb, wz = body
+        ir, lt = 0.25 / self._r4, self._lw * wz
+        ss, sr = self.cfg.odom.speed_sigma, self.cfg.odom.speed_sigma_rel
+        return [quant_var + (ss + sr * abs((-vxb + vyb + lt) * ir)) ** 2,
+                quant_var + (ss + sr * abs((vxb + vyb - lt) * ir)) ** 2,
+                quant_var + (ss + sr * abs((-vxb + vyb - lt) * ir)) ** 2,
+                quant_var + (ss + sr * abs((vxb + vyb + lt) * ir)) ** 2]
+
+    def _odom_R(self, var: list[float]) -> list[list[float]]:
+        """The covariance ``J diag(var) J^T`` of Eq. (1)'s body velocity, in floats."""
+        r4, lw = self._r4, self._lw
         v1, v2, v3, v4 = var
         s = r4 * r4
         vs = v1 + v2 + v3 + v4
@@ -697,7 +725,7 @@ class EkfEstimator:
         xy = s * (-v1 + v2 - v3 + v4)
         xt = s * (-v1 - v2 + v3 + v4) / lw
         yt = s * (v1 - v2 - v3 + v4) / lw
-        return z, [[xx, xy, xt], [xy, yy, yt], [xt, yt, tt]]
+        return [[xx, xy, xt], [xy, yy, yt], [xt, yt, tt]]
 
     # ---------------------------------------------------------------- imu
     def on_imu(self, t_ns: int, gyro_z: float, accel: Sequence[float] | None = None) -> bool:
@@ -817,9 +845,19 @@ class EkfEstimator:
         odometry + gyro update (:meth:`Ekf.prefetch`), at the stamp the next encoder sample
         will likely have; the same floats whether or not that guess is right. Called when a
         step's estimate is out (:meth:`EkfPlugin.after_step`)."""
-        if self._odom_next is not None and self.cfg.odom.enabled and self.cfg.gyro.enabled \
-                and self._pending is None and len(self._odom_rows) == 3:
-            self.ekf.prefetch(self._odom_next)
+        stamp = self._odom_next
+        if stamp is None or not (self.cfg.odom.enabled and self.cfg.gyro.enabled) or \
+                self._pending is not None or len(self._odom_rows) != 3:
+            return
+        self.ekf.prefetch(stamp)
+        if not self.ekf.ahead_valid(stamp):
+            return
+        var = self._wheel_var(self.ekf.predicted_body_velocity(stamp), self._quant_next)
+        R = self._odom_R(var)
+        Rf = self._fused_R(R, self._gyro_var)
+        self._pred = (stamp, self._quant_next, var, R)
+        self._prepared = (R, self._gyro_var, Rf)
+        self.ekf.prepare_odom_gyro(stamp, Rf)
 
     # ---------------------------------------------------------------- output
     def estimate(self, t_ns: int) -> Estimate:
