@@ -111,58 +111,6 @@ def test_fused_update_equals_the_two_updates_in_sequence() -> None:
     assert np.array_equal(b.P, b.P.T)
 
 
-def test_update_computed_ahead_equals_the_direct_one_bit_for_bit() -> None:
-    """Ekf.prefetch (the prediction and H P H^T, after a step) and Ekf.prepare_odom_gyro
-    (with the odometry's R: S^-1, the gain, the posterior P) only move work earlier: the
-    update must give exactly the floats of the filter that computed nothing ahead, use what
-    was computed only while it is valid (same state, time, stamp, R object), and not use a
-    prepared gain when a block is gated."""
-    rng = np.random.default_rng(5)
-    a, b = make(), make()  # a: nothing ahead; b: computed ahead
-    for e in (a, b):
-        e.x = np.array([0.1, -0.2, 0.5, 0.1, 0.05, 0.2, 0.0])
-    expected_hits = 0
-    for k in range(1, 41):
-        t = k * 10_000_000
-        z = [float(v) for v in rng.normal(0, 0.1, 3)]
-        g = 5.0 if k == 19 else float(rng.normal(0.2, 0.01))  # k = 19: a gyro outlier
-        Rf = np.diag([1e-4, 2e-4, 3e-4, 1e-6]) * (1.0 + 0.1 * k)
-        Rf[0, 1] = Rf[1, 0] = 1e-5
-        case = k % 6
-        if case == 0:  # the prediction only
-            b.prefetch(t)
-            expected_hits += 1
-        elif case == 1:  # prediction, then the odometry's part
-            b.prefetch(t)
-            b.prepare_odom_gyro(t, Rf)
-            expected_hits += 1
-        elif case == 2:  # the odometry's part without a prefetch
-            b.prepare_odom_gyro(t, Rf)
-            expected_hits += 1
-        elif case == 3:  # prepared with another R (the update's differs): prediction only
-            b.prepare_odom_gyro(t, Rf * 2.0)
-            expected_hits += 1
-        elif case == 4:  # the wrong stamp: not used
-            b.prefetch(t + 1)
-        elif k % 12 == 5:  # a pose fix in between changes the state: not used
-            b.prepare_odom_gyro(t, Rf)
-            for e in (a, b):
-                e.update_pose(t - 5_000_000, (0.1 * k * 0.01, -0.2, 0.5), [1e-4, 1e-4, 1e-4])
-        else:  # the state replaced outside the updates: not used either
-            b.prepare_odom_gyro(t, Rf)
-            for e in (a, b):
-                e.x = e.x + 1e-3
-        ra, rb = (e._submit("odom_gyro", t, z + [g], Rf, (0, 1, 2), 0.9999, "odom", 0.9999,
-                            "gyro") for e in (a, b))
-        assert (ra.status, ra.parts, ra.mahalanobis2) == (rb.status, rb.parts, rb.mahalanobis2)
-        assert np.array_equal(a.x, b.x) and np.array_equal(a.P, b.P), k
-        assert b.prefetch_hits == expected_hits, k
-        if k == 19:  # case 1: the gain prepared with both blocks in must not be used
-            assert rb.parts == ("accepted", "gated")
-    assert a.prefetch_hits == 0 and b.prefetch_hits == 27
-    assert a.counters == b.counters
-
-
 def test_fused_update_gates_each_block_on_its_own() -> None:
     """A gyro outlier is gated while the odometry of the same stamp is fused: the result is
     the odometry update alone."""

@@ -75,12 +75,6 @@ def test_plugin_matches_direct_front_end_exactly() -> None:
         o = ctrl.step(t * 1e-9, a.pose, a.velocity, tr.trajectory.sample(t * 1e-9))
         twin.step(o.u, ts)
     assert n_early == tr.n_steps - 1  # all but step 0 (the first fix)
-    # every fused update but the first started from what after_step computed ahead (the
-    # prediction, R from it, the gain): step 0's encoder sample only sets the baseline, and
-    # the stamp of step 2's sample is known from step 1's on; 298 of 300 steps. The direct
-    # front end (no after_step) computes the same floats on demand.
-    assert plugin.est.ekf.prefetch_hits == tr.n_steps - 2
-    assert direct.ekf.prefetch_hits == 0
     h = plugin.health()
     assert h["pose.accepted"] == 30 and h["pose_sensor.ignored"] == tr.n_steps
     d = plugin.describe()

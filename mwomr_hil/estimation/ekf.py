@@ -34,15 +34,6 @@ Every update is gated on the Mahalanobis distance ``d^2 = nu^T S^-1 nu`` against
 chi-square quantile of the chosen probability with dof = number of fused rows, and uses the
 Joseph form of the covariance update.
 
-Computed ahead: most of the fused odometry + gyro update does not depend on the measured
-values -- the prediction, ``H P H^T``, and (given R) ``S^-1``, the gain and the Joseph-form
-covariance. :meth:`Ekf.prefetch` and :meth:`Ekf.prepare_odom_gyro` compute those parts
-before the measurement arrives (the front end: after a step's estimate is out, and when the
-encoder sample is in and its gyro partner is not yet), and the update starts from them if
-nothing changed the filter in between. The same operations on the same floats either way:
-only *when* the work is done changes (in a node: while the other processes compute, not
-between the step's last sample and its estimate).
-
 Time: stamps are integer ns. A measurement older than the filter time but within
 ``history_s`` is *buffered and replayed*: the filter rewinds to the last snapshot before it,
 applies it, and re-applies the newer measurements (robot_localization's
@@ -193,25 +184,6 @@ def _positive_definite(A: list[list[float]]) -> bool:
         return False
 
 
-def _h4() -> np.ndarray:
-    """The full odom_gyro update's H (4 x 7) with its constant rows 2-3 (gyro, odometry
-    yaw rate); rows 0-1 are set per update (:meth:`Ekf._odom_gyro_prior`)."""
-    H = np.zeros((4, NX))
-    H[2, 5] = H[3, 5] = H[3, 6] = 1.0
-    return H
-
-
-def _joseph(P: np.ndarray, K: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """The Joseph-form covariance update ``(I - K H) P (I - K H)^T + K R K^T``, symmetrised:
-    symmetric and positive semi-definite by construction, even with rounding errors or a
-    suboptimal gain, where the short form ``(I - K H) P`` slowly loses both (Bucy & Joseph
-    1968)."""
-    IKH = _I - K.dot(H)
-    Pn = IKH.dot(P).dot(IKH.T)
-    Pn += K.dot(R).dot(K.T)
-    return _symmetrised(Pn)
-
-
 def _symmetrised(A: np.ndarray) -> np.ndarray:
     """``(A + A^T) / 2`` as a new array, the same floats as ``(A + A.T) * 0.5`` (IEEE addition
     commutes) at two thirds of its cost: the transpose is copied to contiguous memory first,
@@ -294,37 +266,6 @@ class _Meas:
 
 
 @dataclass(slots=True)
-class _Gain3:
-    """The part of a full odom_gyro update (three odometry rows and the gyro) that depends
-    on its prior and R but not on the measured values (:meth:`Ekf._gain3`)."""
-
-    A: list[list[float]]  # S_oo^-1, the odometry block's innovation covariance inverted
-    sg: float  # S_gg, the gyro row's innovation variance
-    og: tuple[float, float, float]  # S_og
-    PHt: np.ndarray  # (7, 4) P H^T
-    H: np.ndarray  # (4, 7)
-    #: with both blocks accepted: (K, the posterior covariance); () if the Schur complement
-    #: is not positive; None until computed (:meth:`Ekf._gain3_both`)
-    both: tuple[np.ndarray, np.ndarray] | tuple[()] | None = None
-
-
-@dataclass(slots=True)
-class _Ahead:
-    """The next full odom_gyro update, computed ahead (:meth:`Ekf.prefetch`,
-    :meth:`Ekf.prepare_odom_gyro`): valid while the filter still has this x, P and time."""
-
-    x: np.ndarray  # the filter's state it was computed from (the object itself)
-    P: np.ndarray
-    t_ns: int  # the filter's time then
-    stamp: int  # the update's stamp
-    xn: np.ndarray  # the prediction to the stamp
-    Pn: np.ndarray
-    prior: tuple  # Ekf._odom_gyro_prior at the prediction
-    R: np.ndarray | None = None  # the update's R (the object), once its odometry is in
-    gain: _Gain3 | None = None  # Ekf._gain3 with that R
-
-
-@dataclass(slots=True)
 class _Snap:
     t_ns: int
     x: np.ndarray
@@ -363,10 +304,8 @@ class Ekf:
         self._history_ns = int(self.cfg.history_s * 1e9)
         #: H of the full odom_gyro update, rows 2-3 constant, rows 0-1 set per update (a
         #: buffer: filling six numbers costs a fifth of building the array; nothing keeps it)
-        self._H4 = _h4()
-        #: the next odom_gyro update computed ahead (prefetch, prepare_odom_gyro), or None
-        self._pre: _Ahead | None = None
-        self.prefetch_hits = 0  # odom_gyro updates that started from what was computed ahead
+        self._H4 = np.zeros((4, NX))
+        self._H4[2, 5] = self._H4[3, 5] = self._H4[3, 6] = 1.0
 
     # ---------------------------------------------------------------- lifecycle
     @property
@@ -471,69 +410,6 @@ class Ekf:
             return None
         x, P = self._propagate(snap.x, snap.P, int(t_ns) - snap.t_ns)
         return x[0:3].copy(), P[0:3, 0:3].copy()
-
-    def prefetch(self, t_ns: int) -> None:
-        """Compute ahead what the next full odometry + gyro update (all three odometry rows,
-        the front end's usual case) at stamp ``t_ns`` needs before its measurement: the
-        prediction to ``t_ns`` and, at the predicted state, ``H``, ``P H^T`` and ``H P H^T``
-        (:meth:`_odom_gyro_prior`). That update then starts from them if nothing changed
-        the filter in between (the same ``x`` and ``P`` objects and time, that stamp);
-        otherwise it computes them itself. The same operations on the same floats either
-        way, so the results are identical; the point is *when*: the front end calls this
-        after a step's estimate is out (:meth:`EkfPlugin.after_step`), so that a node does
-        this part while the controller and the twin compute, not between the step's sensor
-        samples and its estimate."""
-        t = self.t_ns
-        if t is None or t_ns <= t:
-            return
-        x, P = self._propagate(self.x, self.P, int(t_ns) - t)
-        self._pre = _Ahead(self.x, self.P, t, int(t_ns), x, P,
-                           self._odom_gyro_prior(x, P, _h4()))
-
-    def _ahead(self, stamp: int) -> _Ahead | None:
-        """The computed-ahead update if it is still valid for ``stamp``."""
-        pre = self._pre
-        if pre is not None and pre.x is self.x and pre.P is self.P and \
-                pre.t_ns == self.t_ns and pre.stamp == stamp:
-            return pre
-        return None
-
-    def ahead_valid(self, stamp: int) -> bool:
-        """Whether what was computed ahead for an update at ``stamp`` is still valid."""
-        return self._ahead(stamp) is not None
-
-    def predicted_body_velocity(self, t_ns: int) -> tuple[float, float, float]:
-        """The odometry's ``h(X)`` (Eqs. 2-3 inverted: body velocity ``[xdot_b, ydot_b,
-        thetadot]``) at the filter's prediction to ``t_ns`` (its current state for a time not
-        after the filter's): the same floats as the update at ``t_ns`` would compute, from
-        what :meth:`prefetch` computed if it is still valid."""
-        pre = self._ahead(t_ns)
-        if pre is not None:
-            return pre.prior[3], pre.prior[4], pre.prior[5]
-        x, t = self.x, self.t_ns
-        if t is not None and t_ns > t:
-            x = self._FQ(int(t_ns) - t)[0].dot(x)  # what _propagate computes
-        th, vx, vy, w = x[2:6].tolist()
-        c, s = math.cos(th), math.sin(th)
-        return c * vx + s * vy, -s * vx + c * vy, w
-
-    def prepare_odom_gyro(self, t_ns: int, R: np.ndarray) -> None:
-        """The odometry of the next full odom_gyro update (stamp ``t_ns``, its 4 x 4 R) is
-        in and its gyro sample is not yet: compute ahead, on top of :meth:`prefetch`, what
-        depends on R but not on the measured values -- ``S``, ``S_oo^-1``, and with both
-        blocks in, the gain and the posterior covariance (:meth:`_gain3`,
-        :meth:`_gain3_both`). The update uses them if it comes with this very R object
-        and nothing changed the filter; the floats are the same either way."""
-        pre = self._ahead(t_ns)
-        if pre is None:
-            self.prefetch(t_ns)
-            pre = self._ahead(t_ns)
-            if pre is None:
-                return
-        pre.R = R
-        pre.gain = self._gain3(pre.prior, R)
-        if pre.gain is not None:
-            self._gain3_both(pre.gain, pre.Pn, R)
 
     # ---------------------------------------------------------------- updates (public)
     def update_odometry(self, t_ns: int, body_velocity: Sequence[float], R: Any,
@@ -698,13 +574,6 @@ class Ekf:
         """Predict to m's stamp and apply it (gated)."""
         t = self.t_ns
         assert t is not None
-        pre = self._ahead(m.t_ns) if m.kind == "odom_gyro" and len(m.rows) == 3 else None
-        self._pre = None
-        if pre is not None:  # computed ahead (see prefetch)
-            self.x, self.P, self.t_ns = pre.xn, pre.Pn, m.t_ns
-            self.prefetch_hits += 1
-            return self._apply_odom_gyro(m, pre.xn, pre.Pn, pre.prior,
-                                         pre.gain if pre.R is m.R else None)
         if m.t_ns > t:  # predict to its stamp
             self.x, self.P = self._propagate(self.x, self.P, m.t_ns - t)
             self.t_ns = int(m.t_ns)
@@ -723,7 +592,7 @@ class Ekf:
             IKH = _I.copy()  # I - K H
             IKH[:, 5] -= K
             IKH[:, 6] -= K
-            Pn = IKH.dot(P).dot(IKH.T) + float(m.R[0, 0]) * np.outer(K, K)  # Joseph (_joseph)
+            Pn = IKH.dot(P).dot(IKH.T) + float(m.R[0, 0]) * np.outer(K, K)  # Joseph, see below
             self.P = _symmetrised(Pn)
             return UpdateResult("accepted", d2, m.gate)
         full = len(m.rows) == 3
@@ -767,30 +636,15 @@ class Ekf:
             self._gated_run = 0
         K = PHt.dot(Sinv)  # K = P H^T S^-1
         self.x = x + K.dot(nu)
-        self.P = _joseph(P, K, H, m.R)
+        # Joseph form P = (I - K H) P (I - K H)^T + K R K^T: symmetric and positive
+        # semi-definite by construction, even with rounding errors or a suboptimal gain,
+        # where the short form (I - K H) P slowly loses both (Bucy & Joseph 1968).
+        IKH = _I - K.dot(H)
+        Pn = IKH.dot(P).dot(IKH.T) + K.dot(m.R).dot(K.T)
+        self.P = _symmetrised(Pn)
         return UpdateResult("accepted", d2, m.gate)
 
-    @staticmethod
-    def _odom_gyro_prior(x: np.ndarray, P: np.ndarray, H: np.ndarray) -> tuple:
-        """What the full odom_gyro update needs of the prior (x, P) before its measurement:
-        ``H`` (``H`` filled in: rows 0-1 from the state, Eqs. 2-3 inverted), ``P H^T``,
-        ``H P H^T`` (without R), and ``vxb, vyb, omega, b_g`` for the innovation."""
-        th, vx, vy, w, b = x[2:7].tolist()
-        c, s = math.cos(th), math.sin(th)
-        vxb, vyb = c * vx + s * vy, -s * vx + c * vy
-        # H = [[0, 0, vyb, c, s, 0, 0], [0, 0, -vxb, -s, c, 0, 0], e5, e5 + e6]
-        H[0, 2] = vyb
-        H[0, 3] = c
-        H[0, 4] = s
-        H[1, 2] = -vxb
-        H[1, 3] = -s
-        H[1, 4] = c
-        PHt = P.dot(H.T)  # (7, 4)
-        return H, PHt, H.dot(PHt), vxb, vyb, w, b
-
-    def _apply_odom_gyro(self, m: _Meas, x: np.ndarray, P: np.ndarray,
-                         prior: tuple | None = None, gain: _Gain3 | None = None
-                         ) -> UpdateResult:
+    def _apply_odom_gyro(self, m: _Meas, x: np.ndarray, P: np.ndarray) -> UpdateResult:
         """One update with the odometry rows (Eqs. 1-3, as in :meth:`_apply`) and the gyro
         row ``h = omega + b_g`` stacked: ``H`` ((n+1) x 7), ``R = blockdiag(R_odom, r_g)``.
 
@@ -804,36 +658,42 @@ class Ekf:
         the small parts: a numpy call costs about a microsecond whatever its size; the
         products are ``ndarray.dot``, the same BLAS calls as ``np.dot`` without its
         dispatch.)"""
+        th, vx, vy, w, b = x[2:7].tolist()
+        c, s = math.cos(th), math.sin(th)
+        vxb, vyb = c * vx + s * vy, -s * vx + c * vy
         rows = m.rows
         no = len(rows)
         zl = m.z
-        if no == 3:  # the usual case, in floats where it can: see _gain3
-            if prior is None:
-                prior = self._odom_gyro_prior(x, P, self._H4)
-            H, PHt, _, vxb, vyb, w, b = prior
-            if gain is None:
-                gain = self._gain3(prior, m.R)
-            if gain is None:
-                return UpdateResult("invalid", parts=("invalid", "invalid"))
-            (a00, a01, a02), (_, a11, a12), (_, _, a22) = A = gain.A
-            sg = gain.sg
-            n0, n1, n2, ng = nu = [zl[0] - vxb, zl[1] - vyb, zl[2] - w, zl[3] - w - b]
-            d2o = (a00 * n0 * n0 + a11 * n1 * n1 + a22 * n2 * n2
-                   + 2.0 * (a01 * n0 * n1 + a02 * n0 * n2 + a12 * n1 * n2))
+        if no == 3:  # H = [[0, 0, vyb, c, s, 0, 0], [0, 0, -vxb, -s, c, 0, 0], e5, e5 + e6]
+            H = self._H4
+            H[0, 2] = vyb
+            H[0, 3] = c
+            H[0, 4] = s
+            H[1, 2] = -vxb
+            H[1, 3] = -s
+            H[1, 4] = c
+            nu = [zl[0] - vxb, zl[1] - vyb, zl[2] - w, zl[3] - w - b]
         else:
-            th, vx, vy, w, b = x[2:7].tolist()
-            c, s = math.cos(th), math.sin(th)
-            vxb, vyb = c * vx + s * vy, -s * vx + c * vy
             full = (((0.0, 0.0, vyb, c, s, 0.0, 0.0), vxb),
                     ((0.0, 0.0, -vxb, -s, c, 0.0, 0.0), vyb),
                     ((0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0), w))
             H = np.array([full[r][0] for r in rows] + [(0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0)])
             nu = [zl[i] - full[r][1] for i, r in enumerate(rows)] + [zl[no] - w - b]
-            PHt = P.dot(H.T)  # (7, n+1)
-            S = H.dot(PHt)
-            S += m.R
-            Sl = S.tolist()
-            sg = Sl[no][no]
+        PHt = P.dot(H.T)  # (7, n+1)
+        S = H.dot(PHt)
+        S += m.R
+        Sl = S.tolist()
+        sg = Sl[no][no]
+        if no == 3:  # unrolled: the usual case
+            (s00, s01, s02, o0), (_, s11, s12, o1), (_, _, s22, o2), _ = Sl
+            A = inv_sym3(s00, s01, s02, s11, s12, s22)  # S_oo^-1 (adjugate)
+            if A is None or not sg > 0.0:
+                return UpdateResult("invalid", parts=("invalid", "invalid"))
+            (a00, a01, a02), (_, a11, a12), (_, _, a22) = A
+            n0, n1, n2, ng = nu
+            d2o = (a00 * n0 * n0 + a11 * n1 * n1 + a22 * n2 * n2
+                   + 2.0 * (a01 * n0 * n1 + a02 * n0 * n2 + a12 * n1 * n2))
+        else:
             A = _inv_small([row[:no] for row in Sl[:no]])
             if A is None or not sg > 0.0:
                 return UpdateResult("invalid", parts=("invalid", "invalid"))
@@ -845,13 +705,21 @@ class Ekf:
             return UpdateResult("invalid", d2o, m.gate, parts=("invalid", "invalid"))
         ok_o, ok_g = d2o <= m.gate, d2g <= m.gate2
         if ok_o and ok_g and no == 3:
-            both = gain.both if gain.both is not None else self._gain3_both(gain, P, m.R)
-            if not both:
+            parts = ("accepted", "accepted")
+            q0 = a00 * o0 + a01 * o1 + a02 * o2  # q = S_oo^-1 S_og
+            q1 = a01 * o0 + a11 * o1 + a12 * o2
+            q2 = a02 * o0 + a12 * o1 + a22 * o2
+            sc = sg - (o0 * q0 + o1 * q1 + o2 * q2)  # Schur complement
+            if not sc > 0.0:
                 return UpdateResult("invalid", d2o, m.gate, parts=("invalid", "invalid"))
-            K, self.P = both
-            self.x = x + K.dot(nu)  # a new array: history snapshots keep references
-            return UpdateResult("accepted", d2o, m.gate, parts=("accepted", "accepted"))
-        if ok_o and ok_g:
+            r = 1.0 / sc
+            p0, p1, p2 = q0 * r, q1 * r, q2 * r
+            Si = np.array((a00 + q0 * p0, a01 + q0 * p1, a02 + q0 * p2, -p0,  # (flat: the
+                           a01 + q1 * p0, a11 + q1 * p1, a12 + q1 * p2, -p1,  # cheapest array)
+                           a02 + q2 * p0, a12 + q2 * p1, a22 + q2 * p2, -p2,
+                           -p0, -p1, -p2, r)).reshape(4, 4)
+            R = m.R
+        elif ok_o and ok_g:
             parts = ("accepted", "accepted")
             og = [Sl[i][no] for i in range(no)]  # S_og
             a = [sum(A[i][j] * og[j] for j in range(no)) for i in range(no)]  # S_oo^-1 S_og
@@ -873,47 +741,11 @@ class Ekf:
             return UpdateResult("gated", d2o, m.gate, parts=("gated", "gated"))
         K = PHt.dot(Si)  # K = P H^T S^-1
         self.x = x + K.dot(nu)  # a new array: history snapshots keep references
-        self.P = _joseph(P, K, H, R)
+        IKH = _I - K.dot(H)  # Joseph form, see _apply
+        Pn = IKH.dot(P).dot(IKH.T)
+        Pn += K.dot(R).dot(K.T)
+        self.P = _symmetrised(Pn)
         return UpdateResult("accepted", d2o, m.gate, parts=parts)
-
-    @staticmethod
-    def _gain3(prior: tuple, R: np.ndarray) -> _Gain3 | None:
-        """The full odom_gyro update's measurement-independent part from its prior
-        (:meth:`_odom_gyro_prior`) and R (4 x 4); None if S_oo is singular or
-        ``S_gg <= 0``."""
-        H, PHt, HPHt = prior[0:3]
-        S = HPHt + R
-        (s00, s01, s02, o0), (_, s11, s12, o1), (_, _, s22, o2), (_, _, _, sg) = S.tolist()
-        A = inv_sym3(s00, s01, s02, s11, s12, s22)  # S_oo^-1 (adjugate)
-        if A is None or not sg > 0.0:
-            return None
-        return _Gain3(A, sg, (o0, o1, o2), PHt, H)
-
-    @staticmethod
-    def _gain3_both(g: _Gain3, P: np.ndarray, R: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray] | tuple[()]:
-        """With both blocks in: ``S^-1`` by the Schur complement (see
-        :meth:`_apply_odom_gyro`), the gain ``K`` and the Joseph-form posterior covariance,
-        which depend on the measurement's R but not on its values; () if the Schur
-        complement is not positive. Kept in ``g.both``."""
-        (a00, a01, a02), (_, a11, a12), (_, _, a22) = g.A
-        sg, (o0, o1, o2) = g.sg, g.og
-        q0 = a00 * o0 + a01 * o1 + a02 * o2  # q = S_oo^-1 S_og
-        q1 = a01 * o0 + a11 * o1 + a12 * o2
-        q2 = a02 * o0 + a12 * o1 + a22 * o2
-        sc = sg - (o0 * q0 + o1 * q1 + o2 * q2)  # Schur complement
-        if not sc > 0.0:
-            g.both = ()
-            return ()
-        r = 1.0 / sc
-        p0, p1, p2 = q0 * r, q1 * r, q2 * r
-        Si = np.array((a00 + q0 * p0, a01 + q0 * p1, a02 + q0 * p2, -p0,  # (flat: the
-                       a01 + q1 * p0, a11 + q1 * p1, a12 + q1 * p2, -p1,  # cheapest array)
-                       a02 + q2 * p0, a12 + q2 * p1, a22 + q2 * p2, -p2,
-                       -p0, -p1, -p2, r)).reshape(4, 4)
-        K = g.PHt.dot(Si)  # K = P H^T S^-1
-        g.both = (K, _joseph(P, K, g.H, R))
-        return g.both
 
     def _reset_pose(self, m: _Meas) -> None:
         """Take the fix's pose components as the state; zero their cross-covariances."""

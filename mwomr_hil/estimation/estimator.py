@@ -416,14 +416,6 @@ class EkfEstimator:
         self.counters: Counter[str] = Counter()
         self.last_fit: ScanFit | None = None
         self._enc_prev: tuple[int, np.ndarray] | None = None
-        #: [ns] the stamp the next encoder sample's odometry will likely have (the last one's
-        #: plus its interval), and its quantisation variance [rad^2/s^2] (the same interval),
-        #: for :meth:`prefetch`; None: not known yet
-        self._odom_next: int | None = None
-        self._quant_next = 0.0
-        #: what prefetch computed for that sample: (stamp, quantisation variance, wheel
-        #: variances, R of the body velocity)
-        self._pred: tuple[int, float, list[float], list[list[float]]] | None = None
         self._enc_last_t: int | None = None
         self._imu_last_t: int | None = None
         self._scan_last_t: int | None = None
@@ -437,9 +429,6 @@ class EkfEstimator:
         self.gyro_delay_ns = int(round((0.5 / imu_rate_hz if d is None else d) * 1e9))
         #: a measurement waiting for its partner of the same stamp (odometry <-> gyro)
         self._pending: tuple[str, int, Any, Any] | None = None
-        #: the waiting odometry's R, the gyro variance and the fused R the filter computed
-        #: ahead with (Ekf.prepare_odom_gyro)
-        self._prepared: tuple[Any, float, np.ndarray] | None = None
         self._t0 = 0  # [ns] the filter's start
         #: suspect odometry awaiting the gyro check: stamp -> (yaw rate, its variance)
         self._suspects: dict[int, tuple[float, float]] = {}
@@ -470,16 +459,12 @@ class EkfEstimator:
         self._t0 = int(t0_ns)
         self.counters.clear()
         self._enc_prev = None
-        self._odom_next = None
-        self._quant_next = 0.0
-        self._pred = None
         self._enc_last_t = self._imu_last_t = self._scan_last_t = self._fix_last_t = None
         self._beams = self.cfg.lidar.beams
         self.last_fit = None
         self._odom_rows = tuple(ODOM_ROWS.index(f) for f in self.cfg.odom.fuse)
         self._gyro_R = np.array([[self.cfg.gyro.sigma ** 2]])
         self._pending = None
-        self._prepared = None
         self._suspects = {}
         self._last_gyro = None
 
@@ -531,7 +516,6 @@ class EkfEstimator:
                      (c4 - p4) * q / dt]  # [rad/s] interval mean
             quant_var = (q / dt) ** 2 / 6.0  # two truncations, each uniform on [0, q)
             stamp = t_ns - (t_ns - prev[0]) // 2 if cfg.stamp == "midpoint" else t_ns
-            self._odom_next, self._quant_next = stamp + (t_ns - prev[0]), quant_var
         elif omega is not None:
             try:
                 speed = [float(v) for v in omega]
@@ -541,8 +525,6 @@ class EkfEstimator:
                 return self._bad(src, "shape")
             if not all(map(isf, speed)):
                 return self._bad(src, "non_finite")
-            if self._enc_last_t is not None:
-                self._odom_next, self._quant_next = t_ns + (t_ns - self._enc_last_t), 0.0
             self._enc_last_t = t_ns
             quant_var = 0.0
             stamp = t_ns
@@ -550,13 +532,10 @@ class EkfEstimator:
             return self._bad(src, "empty")
         if max(map(abs, speed)) > cfg.max_wheel_speed:
             return self._bad(src, "implausible_speed")
-        pred, self._pred = self._pred, None
-        R = None
-        if pred is not None and pred[0] == stamp and pred[1] == quant_var and \
-                self.ekf.ahead_valid(stamp):
-            var, R = pred[2], pred[3]  # computed ahead (prefetch), the same floats
-        else:
-            var = self._wheel_var(self.ekf.predicted_body_velocity(stamp), quant_var)
+        ss, sr = cfg.speed_sigma, cfg.speed_sigma_rel
+        w1, w2, w3, w4 = speed
+        var = [quant_var + (ss + sr * abs(w1)) ** 2, quant_var + (ss + sr * abs(w2)) ** 2,
+               quant_var + (ss + sr * abs(w3)) ** 2, quant_var + (ss + sr * abs(w4)) ** 2]
         g = cfg.consistency_gate
         suspect = False
         if g > 0.0:  # the redundant wheel equation (see OdomFusion.consistency_gate)
@@ -564,9 +543,7 @@ class EkfEstimator:
             suspect = r * r > g * g * (var[0] + var[1] + var[2] + var[3])
             if suspect:
                 self.counters["encoders.suspect"] += 1
-        z = self._odom_z(speed)
-        if R is None:
-            R = self._odom_R(var)
+        z, R = self._odom_from_speeds(speed, var)
         if suspect:  # its yaw rate, variance and speeds, for the gyro check (_odom_decision)
             if len(self._suspects) >= 8:
                 del self._suspects[min(self._suspects)]
@@ -667,56 +644,27 @@ class EkfEstimator:
         return self.ekf._submit("gyro", stamp, np.array([z]), self._gyro_R, (0,),
                                 self.cfg.gyro.gate_probability, "gyro").accepted
 
-    @staticmethod
-    def _fused_R(R: list[list[float]], var: float) -> np.ndarray:
-        """``blockdiag(R_odom, r_g)`` of a fused odometry + gyro update (for three odometry
-        rows from a flat tuple: the cheapest array)."""
-        if len(R) == 3:
-            (a, b, c), (d, e, f), (g, h, i) = R
-            return np.array((a, b, c, 0.0, d, e, f, 0.0, g, h, i, 0.0, 0.0, 0.0, 0.0,
-                             var)).reshape(4, 4)
-        return np.array([row + [0.0] for row in R] + [[0.0] * len(R) + [var]])
-
     def _submit_odom_gyro(self, stamp: int, odom: tuple[list, list],
                           gyro: tuple[float, float]) -> bool:
         z, R = odom
-        prep, self._prepared = self._prepared, None
-        if prep is not None and prep[0] is R and prep[1] == gyro[1]:
-            Rf = prep[2]  # the very R the filter computed ahead with (_ready)
+        if len(z) == 3:  # R = blockdiag(R_odom, r_g), from a flat tuple (the cheapest array)
+            (a, b, c), (d, e, f), (g, h, i) = R
+            Rf = np.array((a, b, c, 0.0, d, e, f, 0.0, g, h, i, 0.0, 0.0, 0.0, 0.0,
+                           gyro[1])).reshape(4, 4)
         else:
-            Rf = self._fused_R(R, gyro[1])
+            Rf = np.array([row + [0.0] for row in R] + [[0.0] * len(z) + [gyro[1]]])
         return self.ekf._submit("odom_gyro", stamp, z + [gyro[0]], Rf,
                                 self._odom_rows, self.cfg.odom.gate_probability, "odom",
                                 self.cfg.gyro.gate_probability, "gyro").accepted
 
-    def _odom_z(self, w: list[float]) -> list[float]:
+    def _odom_from_speeds(self, w: list[float], var: list[float]
+                          ) -> tuple[list[float], list[list[float]]]:
         """Eq. (1), ``[xdot_b, ydot_b, thetadot] = (R/4) [[-1, 1, -1, 1], [1, 1, 1, 1],
-        [1, -1, -1, 1]/(L+W)] w``, in floats."""
+        [1, -1, -1, 1]/(L+W)] w``, and its covariance ``J diag(var) J^T``, in floats."""
         r4, lw = self._r4, self._lw
         w1, w2, w3, w4 = w
-        return [r4 * (-w1 + w2 - w3 + w4), r4 * (w1 + w2 + w3 + w4),
-                r4 * (w1 - w2 - w3 + w4) / lw]
-
-    def _wheel_var(self, body: tuple[float, float, float], quant_var: float) -> list[float]:
-        """Per-wheel speed variances [rad^2/s^2] of an encoder sample: its quantisation
-        variance plus ``(speed_sigma + speed_sigma_rel |w_i|)^2``, with ``w_i`` the wheel
-        speeds of the filter's *predicted* body velocity ``body`` (the inverse of Eq. 1,
-        ``w = (1/R) [[-1, 1, L+W], [1, 1, -(L+W)], [-1, 1, -(L+W)], [1, 1, L+W]] v_b``),
-        not of the measured ones: R is then known before the sample (the filter computes
-        the update's gain ahead, :meth:`prefetch`) and does not grow with the sample's own
-        noise (a variance from the measured speed would weight the readings that happen to
-        be high less than those that happen to be low)."""
-        vxb, vyb, wz = body
-        ir, lt = 0.25 / self._r4, self._lw * wz
-        ss, sr = self.cfg.odom.speed_sigma, self.cfg.odom.speed_sigma_rel
-        return [quant_var + (ss + sr * abs((-vxb + vyb + lt) * ir)) ** 2,
-                quant_var + (ss + sr * abs((vxb + vyb - lt) * ir)) ** 2,
-                quant_var + (ss + sr * abs((-vxb + vyb - lt) * ir)) ** 2,
-                quant_var + (ss + sr * abs((vxb + vyb + lt) * ir)) ** 2]
-
-    def _odom_R(self, var: list[float]) -> list[list[float]]:
-        """The covariance ``J diag(var) J^T`` of Eq. (1)'s body velocity, in floats."""
-        r4, lw = self._r4, self._lw
+        z = [r4 * (-w1 + w2 - w3 + w4), r4 * (w1 + w2 + w3 + w4),
+             r4 * (w1 - w2 - w3 + w4) / lw]
         v1, v2, v3, v4 = var
         s = r4 * r4
         vs = v1 + v2 + v3 + v4
@@ -725,7 +673,7 @@ class EkfEstimator:
         xy = s * (-v1 + v2 - v3 + v4)
         xt = s * (-v1 - v2 + v3 + v4) / lw
         yt = s * (v1 - v2 - v3 + v4) / lw
-        return [[xx, xy, xt], [xy, yy, yt], [xt, yt, tt]]
+        return z, [[xx, xy, xt], [xy, yy, yt], [xt, yt, tt]]
 
     # ---------------------------------------------------------------- imu
     def on_imu(self, t_ns: int, gyro_z: float, accel: Sequence[float] | None = None) -> bool:
@@ -839,25 +787,6 @@ class EkfEstimator:
         ct, st = math.cos(float(pose[2])), math.sin(float(pose[2]))
         self.counters["lidar.deskewed"] += 1
         return (ct * vx + st * vy, -st * vx + ct * vy, float(w), period, self._scan_dir)
-
-    def prefetch(self) -> None:
-        """Let the filter compute ahead the measurement-independent part of the next fused
-        odometry + gyro update (:meth:`Ekf.prefetch`), at the stamp the next encoder sample
-        will likely have; the same floats whether or not that guess is right. Called when a
-        step's estimate is out (:meth:`EkfPlugin.after_step`)."""
-        stamp = self._odom_next
-        if stamp is None or not (self.cfg.odom.enabled and self.cfg.gyro.enabled) or \
-                self._pending is not None or len(self._odom_rows) != 3:
-            return
-        self.ekf.prefetch(stamp)
-        if not self.ekf.ahead_valid(stamp):
-            return
-        var = self._wheel_var(self.ekf.predicted_body_velocity(stamp), self._quant_next)
-        R = self._odom_R(var)
-        Rf = self._fused_R(R, self._gyro_var)
-        self._pred = (stamp, self._quant_next, var, R)
-        self._prepared = (R, self._gyro_var, Rf)
-        self.ekf.prepare_odom_gyro(stamp, Rf)
 
     # ---------------------------------------------------------------- output
     def estimate(self, t_ns: int) -> Estimate:

@@ -174,14 +174,9 @@ class EkfPlugin:
 
     def after_step(self) -> None:
         """Fit and fuse the scans of the steps whose estimate is out (see the module
-        docstring), then let the filter compute ahead what the next step's update needs
-        before its samples (:meth:`EkfEstimator.prefetch`: the same floats, computed while
-        a node's controller and twin work); never raises on a bad scan (counted)."""
-        if self._scans:
-            self._fit_waiting()
-        self.est.prefetch()
-
-    def _fit_waiting(self) -> None:
+        docstring); never raises on a bad scan (counted)."""
+        if not self._scans:
+            return
         keep = []
         for scan in self._scans:
             t = getattr(scan, "t_ns", None)
