@@ -91,3 +91,38 @@ def test_plugin_bad_samples_counted() -> None:
     assert h["unknown_sample"] == 1
     est = p.end_of_step(10_000_000)
     assert np.all(np.isfinite(est.pose)) and est.covariance.shape == (3, 3)
+
+
+def test_lidar_off_estimate_leaves_early_from_the_first_step() -> None:
+    """With ``lidar.enabled: false`` no fix can come, so the estimate does not wait for
+    end_of_step (the twin's clock) in any step: update returns it once the step's encoder
+    and IMU samples are in, with the floats of the direct front end's estimate then."""
+    tr = trial()
+    cfg = {"type": "ekf", "lidar": {"enabled": False}}
+    plugin = EkfPlugin(tr.robot, cfg, tr.trajectory.sample(0.0).p)
+    direct = EkfEstimator(EstimatorConfig.from_config(cfg), tr.robot)
+    direct.reset(0, tr.trajectory.sample(0.0).p)
+    suite = SensorSuite.from_config({}, seed=3)
+    twin = Twin(tr.robot, pose0=tr.trajectory.start_pose())
+    suite.reset(0)
+    ts = tr.control_period_ns
+    for k in range(100):
+        t = k * ts
+        out = suite.observe(twin)
+        e = out.encoders
+        got = [plugin.update(SimpleNamespace(t_ns=e.t_ns, omega=tuple(e.omega.tolist()),
+                                             ticks=tuple(int(c) for c in e.counts))),
+               plugin.update(SimpleNamespace(t_ns=out.imu.t_ns, gyro_z=out.imu.gyro_z,
+                                             accel=tuple(out.imu.accel.tolist())))]
+        direct.on_encoders(e.t_ns, e.counts, e.omega)
+        direct.on_imu(out.imu.t_ns, out.imu.gyro_z, out.imu.accel)
+        if out.lidar is not None:
+            assert plugin.update(out.lidar) is None  # counted, not fitted
+        assert got[0] is None and got[1] is not None, k  # early, at the IMU sample
+        assert plugin.end_of_step(t) is None
+        plugin.after_step()
+        b = direct.estimate(t)
+        np.testing.assert_array_equal(got[1].pose, b.pose)
+        np.testing.assert_array_equal(got[1].covariance, b.covariance[:3, :3])
+        twin.step(np.full(4, 1.0), ts)
+    assert plugin.health()["lidar.received"] == 10 and "pose.accepted" not in plugin.health()

@@ -23,7 +23,9 @@ then, without waiting for the ``clock`` -- and ``end_of_step`` is the fallback w
 lost. A scan that arrives after its step's estimate is fitted and fused on arrival; one that
 arrives before (the estimate waits for a lost sample) waits for ``after_step``. Until the
 first fix is in, the estimate always waits for ``end_of_step`` and scans are fitted on
-arrival (the start pose is a guess: the first command should not be computed from it). The
+arrival (the start pose is a guess: the first command should not be computed from it);
+with the lidar off (``estimator.lidar.enabled: false``) no fix can come, and the estimate
+leaves early from the first step. The
 same calls in the same order in both runners, so the floats are the same.
 
 Samples are recognised by their fields (duck typing, so this pure module needs nothing from
@@ -99,7 +101,9 @@ class EkfPlugin:
         self.n_pose_sensor_ignored = 0
         self._scans: list[Any] = []  # scans waiting for after_step
         self._step_t: int | None = None  # stamp of the last end_of_step
-        self._fixed = False  # a lidar fix has been fused
+        #: a lidar fix has been fused, or none can come (lidar off): the estimate may leave
+        #: as soon as the step's encoder and IMU samples are in
+        self._fixed = not self.cfg.lidar.enabled
         #: the samples an early estimate needs: 1 wheel encoders, 2 IMU (the enabled ones)
         self._need = (1 if self.cfg.odom.enabled else 0) | (2 if self.cfg.gyro.enabled else 0)
         self._steps = StepSamples(self._need)  # which of them are in, per stamp
@@ -124,7 +128,7 @@ class EkfPlugin:
         self.n_pose_sensor_ignored = 0
         self._scans = []
         self._step_t = None
-        self._fixed = False
+        self._fixed = not self.cfg.lidar.enabled
         self._steps.clear()
 
     def update(self, sample: Any) -> EkfPluginEstimate | None:
