@@ -287,8 +287,13 @@ def main() -> int:
         for base, what in (("odometry", "what the estimator node adds (same sensor stream)"),
                            ("passthrough", "what estimation with sensor models adds "
                                            "(ideal sensors)")):
+            # paired: each round's EKF run against the same round's baseline run, minutes
+            # apart at most (this machine's speed drifts by tens of per cent over minutes)
+            pairs = sorted(e / b - 1 for e, b in zip(dsteps["ekf"], dsteps[base]))
             print(f"  EKF vs {base}: median {med['ekf'] / med[base] - 1:+.1%}, min "
-                  f"{low['ekf'] / low[base] - 1:+.1%}   {what}   [target <= +10 %]")
+                  f"{low['ekf'] / low[base] - 1:+.1%}; paired by round: median "
+                  f"{statistics.median(pairs):+.1%} (range {pairs[0]:+.1%} .. {pairs[-1]:+.1%})"
+                  f"   {what}   [target <= +10 %]")
     return 0
 
 
