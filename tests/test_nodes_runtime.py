@@ -454,3 +454,54 @@ def test_manager_counts_a_fault_without_an_earlier_state_only_after_the_grace() 
         assert mgr.fault_of("twin", "Y", now=t0 + 9) is None  # another trial's name
         mgr.begin_trial()  # the next trial forgets both
         assert mgr.fault_of("twin", "X", now=mgr._began + 9) is None
+
+
+def test_garbage_collector_is_off_while_a_trial_runs_and_its_finds_are_logged() -> None:
+    """TrialNode: the cyclic collector goes off at 'ready' (its pauses inside steps are
+    missed deadlines) and back on at the end ('idle'), where what it then collects -- here
+    one reference cycle made during the 'trial' -- is logged; pause_gc leaves a collector the
+    program turned off alone."""
+    import gc
+
+    from mwomr_hil.nodes.runtime import pause_gc, resume_gc
+    from mwomr_hil.nodes.trial_node import TrialNode
+
+    class _Gc(TrialNode):
+        NAME = "gctest"
+
+    robot = robot_id()
+    assert gc.isenabled()
+    with linked_sessions() as (s1, s2):
+        watcher = Watcher(s2, robot)
+        node = _Gc(s1, {}, robot)
+        with node:
+            node.trial = "T"
+            node.set_state("ready")
+            assert not gc.isenabled()
+            node.set_state("running")
+            assert not gc.isenabled()
+            a: list[Any] = []
+            a.append(a)  # a cycle: only the collector frees it
+            del a
+            node.set_state("idle")
+            assert gc.isenabled()
+            wait_until(lambda: any("reference cycles" in m.message and "'T'" in m.message
+                                   for m in watcher.logs), 10, "the collector's log line")
+            node.set_state("ready")  # a trial on when the node closes: given back by close
+            assert not gc.isenabled()
+        assert gc.isenabled()
+        a2, b2 = _Gc(s1, {}, robot), _Gc(s1, {}, robot)  # two nodes of one process
+        a2.set_state("ready")
+        b2.set_state("ready")
+        a2.set_state("idle")
+        assert not gc.isenabled()  # b2's trial still runs
+        b2.set_state("faulted", "x")
+        assert gc.isenabled()
+        a2.close()
+        b2.close()
+    gc.disable()  # the program's own choice: left as it is
+    try:
+        pause_gc()
+        assert resume_gc() == 0 and not gc.isenabled()
+    finally:
+        gc.enable()
