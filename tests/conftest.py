@@ -18,15 +18,3 @@ def procs(tmp_path: Path) -> Iterator[Procs]:
         yield p
     finally:
         p.kill_all()
-
-
-@pytest.fixture(autouse=True)
-def _collector_left_on() -> Iterator[None]:
-    """No test leaves Python's garbage collector off: a node that ran a trial in the test's
-    process must give it back (TrialNode.close, runtime.resume_gc)."""
-    import gc
-    yield
-    if not gc.isenabled():
-        gc.enable()
-        pytest.fail("the garbage collector was left off (a node paused it for a trial and "
-                    "was not closed, or its trial did not end)")

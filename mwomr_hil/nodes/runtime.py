@@ -341,44 +341,36 @@ def _in_order(callback: Callable[[zenoh.Sample], None]) -> Any:
 
 
 # ------------------------------------------------------------------------- garbage collector
-#: how many holders (nodes of this process running a trial, the manager's recording) have
-#: :func:`pause_gc` in effect, and whether the first of them turned the collector off
-_gc_holds = 0
-_gc_turned_off = False
+#: whether :func:`pause_gc` turned Python's cyclic garbage collector off (and so turns it on)
+_gc_paused = False
 
 
 def pause_gc() -> None:
-    """Turn Python's cyclic garbage collector off for a trial (after one full collection);
-    each call needs its :func:`resume_gc` (holds are counted: nodes composed in one process
-    each hold it while their trial runs).
+    """Turn Python's cyclic garbage collector off for a trial (after one full collection).
 
     The collector runs when enough container objects have been allocated, in whatever code
-    is running then: inside a step, pauses of 0.2-0.5 ms (young generation) and 1.6-6.7 ms
-    (middle) measured in the nodes, about 60 and 5 per node per 20 s lockstep trial, more in
+    is running then: inside a step, a pause of 0.2 ms (young generation) to 2.5 ms (middle)
+    measured in the nodes, 60 and 5 of them per 20 s lockstep trial in each node, more in
     real time at 1 kHz -- a missed deadline each time. A step creates no reference cycles
     (0 objects for the collector after a 20 s paper trial run in process with it off), so
     nothing accumulates: reference counting frees everything; :func:`resume_gc` after the
-    trial collects (and reports) whatever did. A collector the program had turned off
-    itself is left off."""
-    global _gc_holds, _gc_turned_off
-    if _gc_holds == 0 and gc.isenabled():
+    trial collects (and reports) whatever did. Nothing is done if the collector was already
+    off."""
+    global _gc_paused
+    if not _gc_paused and gc.isenabled():
         gc.collect()
         gc.disable()
-        _gc_turned_off = True
-    _gc_holds += 1
+        _gc_paused = True
 
 
 def resume_gc() -> int:
-    """Release one :func:`pause_gc`; the last one turns the collector back on (if pause_gc
-    turned it off) and collects: the number of unreachable objects found (objects in
-    reference cycles made while it was off); 0 otherwise."""
-    global _gc_holds, _gc_turned_off
-    if _gc_holds == 0:
+    """Turn the collector back on after :func:`pause_gc` and collect: the number of
+    unreachable objects found (objects in reference cycles made during the trial); 0 if
+    it was not paused."""
+    global _gc_paused
+    if not _gc_paused:
         return 0
-    _gc_holds -= 1
-    if _gc_holds or not _gc_turned_off:
-        return 0
-    _gc_turned_off = False
+    _gc_paused = False
     gc.enable()
     return gc.collect()
 

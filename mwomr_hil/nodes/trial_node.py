@@ -45,7 +45,6 @@ class TrialNode(Node):
         #: a plant node's (twin, sensor models) of the last prepared trial: what its injected
         #: faults did goes into the status counters, also after the trial (the report)
         self.fault_source: tuple[Any, Any] | None = None
-        self._gc_held = False  # this node holds pause_gc (a trial is on)
         super().__init__(session, robot, **kw)
 
     def status_counters(self) -> dict[str, int]:
@@ -119,28 +118,14 @@ class TrialNode(Node):
         """Also: Python's cyclic garbage collector is off from ``ready`` until the trial
         ends (:func:`~mwomr_hil.nodes.runtime.pause_gc`: its pauses inside steps are
         missed deadlines); objects it then finds in reference cycles are logged."""
-        if state == "ready" and not self._gc_held:
-            self._gc_held = True
+        if state == "ready":
             pause_gc()
         elif state in ("idle", "done", "faulted"):
-            self._release_gc()
-        super().set_state(state, reason)
-
-    def _release_gc(self) -> None:
-        if self._gc_held:
-            self._gc_held = False
             n = resume_gc()
             if n:
                 self.log(LOG_INFO, f"trial {self.trial!r}: {n} objects in reference cycles "
                          "collected after the trial (the collector is off while one runs)")
-
-    def close(self) -> None:
-        """Also gives back the garbage collector if a trial was still on (see set_state)."""
-        try:
-            self._release_gc()
-        except zenoh.ZError:  # the session is gone: the log line is lost, not the close
-            pass
-        super().close()
+        super().set_state(state, reason)
 
     def fault(self, reason: str) -> None:
         """Go to ``faulted`` with ``reason`` (logged as an error and in the status)."""
