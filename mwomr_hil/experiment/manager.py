@@ -48,8 +48,8 @@ import msgspec
 from ..msgs import keys
 from ..msgs.codec import ns_to_time
 from ..msgs.types import VERSION, NodeStatus, TrialControl
-from ..nodes.runtime import (Node, NodeError, ZenohOptions, loopback_mesh, now_ns, pause_gc,
-                             recorder_rt_priority, resume_gc, scheduling, set_default_scheduling,
+from ..nodes.runtime import (Node, NodeError, ZenohOptions, loopback_mesh, now_ns,
+                             recorder_rt_priority, scheduling, set_default_scheduling,
                              unix_socket_dir)
 from ..nodes.trials import actuator_limit, timeout, trial_digest, trial_json, trial_to_dict
 from .result import TrialResult
@@ -391,11 +391,7 @@ def run_trial_distributed(mgr: ManagerNode, exp: ExperimentSpec, trial: TrialSpe
             mgr.trial = trial.name
             mgr.set_state("running")
             mgr.send("start", trial.name, epoch)
-            pause_gc()  # the recorder's drain runs in this process (see pause_gc)
-            try:
-                _watch(mgr, rec, trial, stall, node_faults, faults, bar)
-            finally:
-                resume_gc()
+            _watch(mgr, rec, trial, stall, node_faults, faults, bar)
         if mgr.lost and trial.mode == "realtime":
             # give the twin its deadman time to react to a lost node, so the log shows it
             def twin_reacted() -> bool:

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import gc
 import logging
 import os
 import queue
@@ -338,41 +337,6 @@ def _in_order(callback: Callable[[zenoh.Sample], None]) -> Any:
         return zenoh.handlers.Callback(callback, indirect=False)
     except (AttributeError, TypeError):  # a zenoh-python without the (unstable) option
         return callback
-
-
-# ------------------------------------------------------------------------- garbage collector
-#: whether :func:`pause_gc` turned Python's cyclic garbage collector off (and so turns it on)
-_gc_paused = False
-
-
-def pause_gc() -> None:
-    """Turn Python's cyclic garbage collector off for a trial (after one full collection).
-
-    The collector runs when enough container objects have been allocated, in whatever code
-    is running then: inside a step, a pause of 0.2 ms (young generation) to 2.5 ms (middle)
-    measured in the nodes, 60 and 5 of them per 20 s lockstep trial in each node, more in
-    real time at 1 kHz -- a missed deadline each time. A step creates no reference cycles
-    (0 objects for the collector after a 20 s paper trial run in process with it off), so
-    nothing accumulates: reference counting frees everything; :func:`resume_gc` after the
-    trial collects (and reports) whatever did. Nothing is done if the collector was already
-    off."""
-    global _gc_paused
-    if not _gc_paused and gc.isenabled():
-        gc.collect()
-        gc.disable()
-        _gc_paused = True
-
-
-def resume_gc() -> int:
-    """Turn the collector back on after :func:`pause_gc` and collect: the number of
-    unreachable objects found (objects in reference cycles made during the trial); 0 if
-    it was not paused."""
-    global _gc_paused
-    if not _gc_paused:
-        return 0
-    _gc_paused = False
-    gc.enable()
-    return gc.collect()
 
 
 def now_ns() -> int:

@@ -24,7 +24,7 @@ import zenoh
 from ..experiment.spec import TrialSpec
 from ..msgs import keys
 from ..msgs.types import TrialControl
-from .runtime import LOG_ERROR, LOG_INFO, Node, pause_gc, resume_gc
+from .runtime import LOG_ERROR, LOG_INFO, Node
 from .trials import timeout, trial_digest
 
 
@@ -113,19 +113,6 @@ class TrialNode(Node):
                        f"{', '.join(missing)}")
             return
         self.set_state("ready")
-
-    def set_state(self, state: str, reason: str = "") -> None:
-        """Also: Python's cyclic garbage collector is off from ``ready`` until the trial
-        ends (:func:`~mwomr_hil.nodes.runtime.pause_gc`: its pauses inside steps are
-        missed deadlines); objects it then finds in reference cycles are logged."""
-        if state == "ready":
-            pause_gc()
-        elif state in ("idle", "done", "faulted"):
-            n = resume_gc()
-            if n:
-                self.log(LOG_INFO, f"trial {self.trial!r}: {n} objects in reference cycles "
-                         "collected after the trial (the collector is off while one runs)")
-        super().set_state(state, reason)
 
     def fault(self, reason: str) -> None:
         """Go to ``faulted`` with ``reason`` (logged as an error and in the status)."""
