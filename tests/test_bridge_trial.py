@@ -18,12 +18,14 @@ from pathlib import Path
 import pytest
 import yaml
 from mcap.reader import make_reader
+from nodes_support import fifo_allowed
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(tmp_path: Path, via: str, mode: str = "lockstep", duration: float = 4.0,
-         estimator: dict | None = None, slack: bool = False, feedback: str = "") -> dict:
+         estimator: dict | None = None, slack: bool = False, feedback: str = "",
+         rt_priority: int = 0) -> dict:
     exp = yaml.safe_load((ROOT / "experiments" / "paper_lemniscate.yaml").read_text())
     exp["name"] = f"lemniscate-{via}"
     exp["plant"]["via"] = via
@@ -41,7 +43,8 @@ def _run(tmp_path: Path, via: str, mode: str = "lockstep", duration: float = 4.0
     cfg.write_text(yaml.safe_dump(exp))
     out = tmp_path / tag
     p = subprocess.run([sys.executable, "-m", "mwomr_hil.cli", "run", str(cfg), "--out",
-                        str(out), "--only", "bfanftsmc", "--duration", str(duration)],
+                        str(out), "--only", "bfanftsmc", "--duration", str(duration)]
+                       + (["--rt-priority", str(rt_priority)] if rt_priority else []),
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     report = json.loads((out / "report.json").read_text())
@@ -92,8 +95,13 @@ def test_realtime_trial_behind_the_bridge_runs_every_step(tmp_path: Path) -> Non
     forwards, the controller answers; no deadman, no watchdog, every step applied. The
     watchdogs are set to 1-2 s here (defaults 80 / 200 ms): what is tested is the real-time
     pipeline, not this shared machine's latency (with the defaults a load of ~4 tripped the
-    MCU's 200 ms watchdog; latency is measured by bench/bench_bridge.py)."""
-    t = _run(tmp_path, "can", mode="realtime", duration=2.0, slack=True)
+    MCU's 200 ms watchdog; latency is measured by bench/bench_bridge.py). Where the machine
+    allows SCHED_FIFO the processes run under it (``--rt-priority 10``): a real-time trial
+    skips the steps whose command is late, and with the default scheduling other work on
+    the machine made it skip up to 58 of 200 (two busy loops beside it; one seen in a full
+    test run), which is the machine, not the pipeline."""
+    t = _run(tmp_path, "can", mode="realtime", duration=2.0, slack=True,
+             rt_priority=10 if fifo_allowed() else 0)
     assert t["samples"] == 200
     with open(t["mcap"], "rb") as fh:
         status = [json.loads(m.data) for _, ch, m in make_reader(fh).iter_messages(
