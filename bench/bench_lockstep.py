@@ -424,18 +424,42 @@ def distributed(exp: Any, trial: TrialSpec, work: Path, compose: tuple[str, ...]
     return res, cpu, path
 
 
+def handler_times(meta: dict[str, dict[str, str]]) -> dict[str, dict[str, int]]:
+    """[ns] wall time in each node's handlers per input key, from the nodes' final status
+    counters (``handler_ns.<key>``) in the MCAP's outcome metadata (the node's lifetime:
+    for a bench run, this trial and its few control messages)."""
+    nodes = json.loads((meta.get("mwomr.outcome") or {}).get("nodes_json", "{}"))
+    pre = "handler_ns."
+    return {n: {k[len(pre):]: int(v) for k, v in (st.get("counters") or {}).items()
+                if k.startswith(pre)} for n, st in nodes.items()}
+
+
+def handler_line(d: list[dict[str, dict[str, int]]], steps: int) -> str:
+    """Median wall time [us] per step in each node's handlers, by key, over runs."""
+    out = []
+    for node in sorted({n for x in d for n in x}):
+        ks = sorted({k for x in d for k in x.get(node, {})})
+        med = {k: statistics.median(x.get(node, {}).get(k, 0) for x in d) for k in ks}
+        parts = [f"{k} {med[k] / steps / 1e3:.0f}" for k in ks
+                 if k != keys.TRIAL_CONTROL and med[k] / steps >= 500]  # >= 0.5 us a step
+        if parts:
+            out.append(f"{node}: {', '.join(parts)}")
+    return "; ".join(out) + " us"
+
+
 def lockstep(exp: Any, trial: TrialSpec, work: Path, compose: tuple[str, ...] = ()
-             ) -> tuple[float, int, dict, dict[str, float], Path]:
-    """(per-step wall [s], steps, latency stats, CPU [s] per process, MCAP path) of one
-    lockstep trial over Zenoh."""
+             ) -> tuple[float, int, dict, dict[str, float], Path, dict[str, dict[str, int]]]:
+    """(per-step wall [s], steps, latency stats, CPU [s] per process, MCAP path, handler
+    time per node and key [ns]) of one lockstep trial over Zenoh."""
     res, cpu, path = distributed(exp, trial, work, compose)
     if res.faulted:
         raise SystemExit(f"lockstep trial faulted: {res.faulted}")
     from mwomr_hil.experiment.recorder import _scan
-    msgs, _, _, _ = _scan(path)
+    msgs, meta, _, _ = _scan(path)
     clock = [t for t, _ in msgs[keys.Keys(trial.robot_id).key(keys.CLOCK)]]
     per_step = (clock[-1] - clock[0]) / 1e9 / (len(clock) - 1)
-    return per_step, res.samples, res.meta.get("cmd_latency_ns") or {}, cpu, path
+    return (per_step, res.samples, res.meta.get("cmd_latency_ns") or {}, cpu, path,
+            handler_times(meta))
 
 
 def main() -> None:
@@ -461,15 +485,18 @@ def main() -> None:
     ts = trial.control_period_ns / 1e9
 
     ring, traffic, steps, cpus, tcpus, csteps, ccpus = [], [], [], [], [], [], []
+    handlers: list[dict[str, dict[str, int]]] = []
     latency: dict = {}
     n = 0
     for _ in range(args.repeats):  # interleaved, so that all see the same machine load
         with tempfile.TemporaryDirectory() as d:
-            per_step, n, latency, cpu, path = lockstep(exp, trial, Path(d))
+            per_step, n, latency, cpu, path, hnd = lockstep(exp, trial, Path(d))
             spec = traffic_spec(path, trial)
+        handlers.append(hnd)
         if args.compose:
             with tempfile.TemporaryDirectory() as d:
-                c_step, cn, c_lat, c_cpu, _ = lockstep(exp, trial, Path(d), tuple(args.compose))
+                c_step, cn, c_lat, c_cpu, _, _ = lockstep(exp, trial, Path(d),
+                                                         tuple(args.compose))
             csteps.append(c_step)
             ccpus.append({k: v / cn for k, v in c_cpu.items()})
         steps.append(per_step)
@@ -496,6 +523,7 @@ def main() -> None:
     print(f"lockstep step over Zenoh:    {step * 1e6:7.1f} us  ({n} steps x {args.repeats}; "
           f"runs {', '.join(f'{s * 1e6:.0f}' for s in steps)} us); CPU per step: "
           f"{cpu_line(cpus)}")
+    print(f"  in the nodes' handlers per step (wall, by input key): {handler_line(handlers, n)}")
     print(f"  steps/s {1 / step:8.0f}   real-time factor {ts / step:6.1f}x at "
           f"{1 / ts:g} Hz (target >= 20x)")
     print(f"  step / 3-hop ring              {step / r3:5.2f}x (target <= 1.5x)")

@@ -454,3 +454,39 @@ def test_manager_counts_a_fault_without_an_earlier_state_only_after_the_grace() 
         assert mgr.fault_of("twin", "Y", now=t0 + 9) is None  # another trial's name
         mgr.begin_trial()  # the next trial forgets both
         assert mgr.fault_of("twin", "X", now=mgr._began + 9) is None
+
+
+@pytest.mark.parametrize("direct", [False, True])
+def test_handler_wall_time_is_counted_per_key_and_published(direct: bool) -> None:
+    """Node.handler_ns: the wall time in each key's handler, queued (node thread) or direct
+    (Zenoh's thread), published as ``handler_ns.<key>`` status counters (bench_lockstep
+    prints them per step). A handler that sleeps 5 ms per message, 3 messages: at least
+    15 ms counted (a lower bound: a sleep never returns early; no upper bound is asserted)."""
+    import time
+
+    class _Slow(_Echo):
+        NAME = "slow"
+        DIRECT = frozenset({keys.CMD}) if direct else frozenset()
+
+        def on_cmd(self, msg: WheelCommand, arrival_ns: int) -> None:
+            time.sleep(0.005)
+            super().on_cmd(msg, arrival_ns)
+
+    robot = robot_id()
+    with linked_sessions() as (s1, s2):
+        watcher = Watcher(s2, robot)
+        node = _Slow(s1, robot)
+        with node:
+            wait_until(lambda: watcher.is_alive("slow"), 10, "the node's token")
+            pub = s2.declare_publisher(keys.Keys(robot).key(keys.CMD))
+            for i in range(3):
+                pub.put(encode(WheelCommand(timestamp=ns_to_time(i + 1), seq=i,
+                                            u=[0.0, 0.0, 0.0, 0.0])))
+            wait_until(lambda: (node.spin_once(0.01) or True) and len(node.got) == 3, 10,
+                       "three commands handled")
+            assert node.msgs_in[keys.CMD] == 3
+            assert node.handler_ns[keys.CMD] >= 3 * 5_000_000
+            node.publish_status()
+            wait_until(lambda: (st := watcher.last("slow")) is not None
+                       and st.counters.get(f"handler_ns.{keys.CMD}", 0) >= 15_000_000, 10,
+                       "the status with the handler time")

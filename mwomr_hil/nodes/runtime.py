@@ -426,6 +426,9 @@ class Node:
         self.health_period_ns = int(health_period_s * 1e9)
         # health counters (per key suffix)
         self.msgs_in: Counter[str] = Counter()
+        #: [ns] wall time spent in the handlers of each key suffix (what a step's stages
+        #: cost inside the node; published as ``handler_ns.<suffix>`` status counters)
+        self.handler_ns: Counter[str] = Counter()
         self.msgs_out: Counter[str] = Counter()
         self.decode_errors: Counter[str] = Counter()
         self.deadline_misses = 0
@@ -484,8 +487,9 @@ class Node:
         wildcard = "*" in suffix
         prefix_len = len(self.keys.prefix) + 1
         lock = self._dispatch
-        counts = self.msgs_in
+        counts, busy = self.msgs_in, self.handler_ns
         get_ident, pinned = threading.get_ident, _PINNED
+        clock = time.perf_counter_ns
 
         def callback(sample: zenoh.Sample) -> None:
             arrival = time.time_ns()
@@ -504,10 +508,12 @@ class Node:
                 if self._closed:
                     return
                 counts[sfx] += 1
+                t0 = clock()
                 try:
                     handler(msg, arrival)
                 except Exception as exc:  # re-raised on the node thread, as if queued
                     inbox.put((_reraise, exc, None, 0))
+                busy[sfx] += clock() - t0
 
         self._subs.append(self.session.declare_subscriber(self.keys.key(suffix),
                                                           _in_order(callback)))
@@ -670,9 +676,15 @@ class Node:
             return False
         handler, msg, suffix, arrival = item
         with self._dispatch:
-            if suffix is not None:
-                self.msgs_in[suffix] += 1
-            handler(msg, arrival)
+            if suffix is None:
+                handler(msg, arrival)
+                return True
+            self.msgs_in[suffix] += 1
+            t0 = time.perf_counter_ns()
+            try:
+                handler(msg, arrival)
+            finally:
+                self.handler_ns[suffix] += time.perf_counter_ns() - t0
         return True
 
     def run(self) -> int:
@@ -689,7 +701,8 @@ class Node:
         self.publish_status()
 
     def status_counters(self) -> dict[str, int]:
-        """Node-specific counters for ``NodeStatus.counters`` (a subclass adds its own)."""
+        """Node-specific counters for ``NodeStatus.counters`` (a subclass adds its own; the
+        handlers' wall time per key, ``handler_ns.<suffix>``, is added to them)."""
         return {}
 
     def publish_status(self) -> None:
@@ -701,7 +714,8 @@ class Node:
                 trial=self.trial, reason=self.reason, msgs_in=dict(self.msgs_in),
                 msgs_out=dict(self.msgs_out), decode_errors=errors,
                 deadline_misses=self.deadline_misses, step=self.step, pid=os.getpid(),
-                counters=self.status_counters()))
+                counters={**self.status_counters(),
+                          **{f"handler_ns.{k}": v for k, v in self.handler_ns.items()}}))
         self._next_health = time.monotonic_ns() + self.health_period_ns
 
     def log(self, level: int, text: str, _depth: int = 1) -> None:
