@@ -257,32 +257,40 @@ class _Echo(Node):
         self.got.append(msg)
 
 
-def test_node_counts_malformed_payloads_logs_once_per_kind_and_closes_twice() -> None:
+@contextlib.contextmanager
+def _cmd_node(cls: type[_Echo]) -> Iterator[tuple[Any, Watcher, Any]]:
+    """A node of ``cls`` alive on one of two linked sessions; on the other a watcher and a
+    publisher on the node's input key (``cmd``)."""
     robot = robot_id()
     with linked_sessions() as (s1, s2):
         watcher = Watcher(s2, robot)
-        node = _Echo(s1, robot)
+        node = cls(s1, robot)
         with node:
-            wait_until(lambda: watcher.is_alive("echo"), 10, "the echo node's token")
-            pub = s2.declare_publisher(keys.Keys(robot).key(keys.CMD))
-            good = WheelCommand(timestamp=ns_to_time(5), seq=0, u=[1.0, 2.0, 3.0, 4.0])
-            for payload in [*GARBAGE, encode(good), *GARBAGE]:  # every kind twice
-                pub.put(payload)
-            wait_until(lambda: (node.spin_once(0.01) or True) and len(node.got) == 1
-                       and sum(node.decode_errors.values()) == 6, 10, "all payloads handled")
-            while node.spin_once(0.05):  # the queued warnings
-                pass
-            assert node.got == [good]
-            assert node.msgs_in[keys.CMD] == 1
-            assert node.decode_errors[keys.CMD] == 6  # 3 kinds x 2, each dropped and counted
-            node.publish_status()
-            wait_until(lambda: (st := watcher.last("echo")) is not None
-                       and st.decode_errors.get(keys.CMD) == 6, 10, "status with the counts")
-            wait_until(lambda: len([m for m in watcher.logs if "malformed" in m.message]) >= 3,
-                       10, "the warnings")
-            warnings = [m for m in watcher.logs if "malformed" in m.message]
-            assert len(warnings) == 3  # once per kind, not per payload
-            assert all(m.level == 3 and m.name == "echo" and m.file for m in warnings)
+            wait_until(lambda: watcher.is_alive(cls.NAME), 10, f"the {cls.NAME} node's token")
+            yield node, watcher, s2.declare_publisher(keys.Keys(robot).key(keys.CMD))
+
+
+def test_node_counts_malformed_payloads_logs_once_per_kind_and_closes_twice() -> None:
+    with _cmd_node(_Echo) as (node, watcher, pub):
+        good = WheelCommand(timestamp=ns_to_time(5), seq=0, u=[1.0, 2.0, 3.0, 4.0])
+        for payload in [*GARBAGE, encode(good), *GARBAGE]:  # every kind twice
+            pub.put(payload)
+        wait_until(lambda: (node.spin_once(0.01) or True) and len(node.got) == 1
+                   and sum(node.decode_errors.values()) == 6, 10, "all payloads handled")
+        while node.spin_once(0.05):  # the queued warnings
+            pass
+        assert node.got == [good]
+        assert node.msgs_in[keys.CMD] == 1
+        assert node.decode_errors[keys.CMD] == 6  # 3 kinds x 2, each dropped and counted
+        node.publish_status()
+        wait_until(lambda: (st := watcher.last("echo")) is not None
+                   and st.decode_errors.get(keys.CMD) == 6, 10, "status with the counts")
+        wait_until(lambda: len([m for m in watcher.logs if "malformed" in m.message]) >= 3,
+                   10, "the warnings")
+        warnings = [m for m in watcher.logs if "malformed" in m.message]
+        assert len(warnings) == 3  # once per kind, not per payload
+        assert all(m.level == 3 and m.name == "echo" and m.file for m in warnings)
+        node.close()
         node.close()  # safe twice
         wait_until(lambda: not watcher.is_alive("echo"), 10, "the token to go away")
 
@@ -472,21 +480,15 @@ def test_handler_wall_time_is_counted_per_key_and_published(direct: bool) -> Non
             time.sleep(0.005)
             super().on_cmd(msg, arrival_ns)
 
-    robot = robot_id()
-    with linked_sessions() as (s1, s2):
-        watcher = Watcher(s2, robot)
-        node = _Slow(s1, robot)
-        with node:
-            wait_until(lambda: watcher.is_alive("slow"), 10, "the node's token")
-            pub = s2.declare_publisher(keys.Keys(robot).key(keys.CMD))
-            for i in range(3):
-                pub.put(encode(WheelCommand(timestamp=ns_to_time(i + 1), seq=i,
-                                            u=[0.0, 0.0, 0.0, 0.0])))
-            wait_until(lambda: (node.spin_once(0.01) or True) and len(node.got) == 3, 10,
-                       "three commands handled")
-            assert node.msgs_in[keys.CMD] == 3
-            assert node.handler_ns[keys.CMD] >= 3 * 5_000_000
-            node.publish_status()
-            wait_until(lambda: (st := watcher.last("slow")) is not None
-                       and st.counters.get(f"handler_ns.{keys.CMD}", 0) >= 15_000_000, 10,
-                       "the status with the handler time")
+    with _cmd_node(_Slow) as (node, watcher, pub):
+        for i in range(3):
+            pub.put(encode(WheelCommand(timestamp=ns_to_time(i + 1), seq=i,
+                                        u=[0.0, 0.0, 0.0, 0.0])))
+        wait_until(lambda: (node.spin_once(0.01) or True) and len(node.got) == 3, 10,
+                   "three commands handled")
+        assert node.msgs_in[keys.CMD] == 3
+        assert node.handler_ns[keys.CMD] >= 3 * 5_000_000
+        node.publish_status()
+        wait_until(lambda: (st := watcher.last("slow")) is not None
+                   and st.counters.get(f"handler_ns.{keys.CMD}", 0) >= 15_000_000, 10,
+                   "the status with the handler time")
