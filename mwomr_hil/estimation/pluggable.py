@@ -25,8 +25,8 @@ arrives before (the estimate waits for a lost sample) waits for ``after_step``. 
 first fix is in, the estimate always waits for ``end_of_step`` and scans are fitted on
 arrival (the start pose is a guess: the first command should not be computed from it);
 with the lidar off (``estimator.lidar.enabled: false``) no fix can come, and the estimate
-leaves early from the first step. The
-same calls in the same order in both runners, so the floats are the same.
+leaves early from the first step. The same calls in the same order in both runners, so the
+floats are the same.
 
 Samples are recognised by their fields (duck typing, so this pure module needs nothing from
 ``nodes``): ``ranges`` -> a lidar scan (``LidarScan``), ``gyro_z`` -> IMU, ``omega`` (and an
