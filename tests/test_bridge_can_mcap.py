@@ -279,7 +279,13 @@ def test_the_bridge_is_ready_before_the_trial_starts(tmp_path: Path) -> None:
     t = _run(tmp_path, None, env=env)
     _, msgs, _ = _read(t["mcap"])
     control = [(lt, m) for lt, m in msgs["mwomr/mwomr0/" + keys.TRIAL_CONTROL]]
-    (start_t,) = [lt for lt, m in control if m["command"] == "start"]
+
+    def sent(m: dict) -> int:  # [ns] the publisher's wall clock (one machine: one clock)
+        return m["timestamp"]["sec"] * 1_000_000_000 + m["timestamp"]["nsec"]
+    # by the publishers' stamps, not the recorder's receive times: the manager may act on
+    # the bridge's 'ready' (and send 'start') before the recorder's own subscription has
+    # received that 'ready' (seen once in CI: 13 us apart)
+    (start_t,) = [sent(m) for _, m in control if m["command"] == "start"]
     # a reset, then 'prepare' repeated every 0.5 s (manager.PREPARE_REPEAT_S) while the
     # bridge was late (3 s), 'start', the end
     commands = [m["command"] for _, m in control]
@@ -287,7 +293,7 @@ def test_the_bridge_is_ready_before_the_trial_starts(tmp_path: Path) -> None:
     n_prep = commands.index("start") - 1
     assert commands[1:1 + n_prep] == ["prepare"] * n_prep and n_prep >= 2, commands
     assert commands[1 + n_prep:] == ["start", "stop"], commands
-    ready = [lt for lt, m in msgs["mwomr/mwomr0/" + keys.status("bridge")]
+    ready = [sent(m) for _, m in msgs["mwomr/mwomr0/" + keys.status("bridge")]
              if m["state"] == "ready" and m["trial"] == t["name"]]
     assert ready and min(ready) < start_t, (ready[:3], start_t)
     assert len(msgs["mwomr/mwomr0/" + keys.CMD]) == t["samples"] == 100
