@@ -115,6 +115,13 @@ def test_lemniscate_lockstep_over_zenoh_equals_inprocess(tmp_path: Path) -> None
         assert compute_metrics(res, trial) == compute_metrics(ref, trial)
         assert res.meta["feedback"] == ref.meta["feedback"]
         assert res.events == ref.events
+        # where the step went (report "Where the step goes"): from the nodes' status deltas
+        # over this trial alone (the same node processes serve all four trials), every
+        # step's estimate handled once by the controller and its command once by the twin
+        h = res.meta["handlers"]
+        assert h["controller"][keys.ESTIMATE]["messages"] == res.samples == trial.n_steps
+        assert h["twin"][keys.CMD]["messages"] == trial.n_steps
+        assert all(v["ns"] > 0 for node in NODE_NAMES for v in h[node].values()), h
         nodes = check_mcap(Path(path), trial)  # type: ignore[arg-type]
         pids |= {n["pid"] for name, n in nodes.items() if name in NODE_NAMES}
         meta, again = read_trial(path)  # type: ignore[arg-type]

@@ -162,3 +162,34 @@ def test_read_trial_errors_name_the_file(tmp_path: Path) -> None:
     out = subprocess.run([sys.executable, "-m", "mwomr_hil.cli", "report", str(bad), "--out",
                           str(tmp_path / "r")], capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "bad.mcap" in out.stderr
+
+
+def test_handler_times_are_the_trials_status_deltas() -> None:
+    """recorder._handler_times: per node and key, the last recorded status minus the first
+    (a node's counters span its life). Hand calculation: the estimator handled 10 -> 310
+    encoder messages in 1.0 -> 4.0 ms of handler time (300 messages, 3 ms); trial/control is
+    left out; a node whose pid changed (restarted) and one with a single status are left
+    out; a key with no new message is left out."""
+    from mwomr_hil.experiment.recorder import _handler_times
+    from mwomr_hil.msgs.types import NodeStatus
+
+    def st(node: str, pid: int, n: dict[str, int], ns: dict[str, int]) -> bytes:
+        return encode(NodeStatus(
+            timestamp=ns_to_time(1), seq=0, node=node, state="idle", trial="t", reason="",
+            msgs_in=n, msgs_out={}, decode_errors={}, deadline_misses=0, pid=pid,
+            counters={"fault.x": 3, **{f"handler_ns.{k}": v for k, v in ns.items()}}))
+    enc, imu, ctl = keys.ENCODERS, keys.IMU, keys.TRIAL_CONTROL
+    pre = "mwomr/r"
+    msgs = {
+        f"{pre}/status/estimator": [
+            (1, st("estimator", 7, {enc: 10, imu: 5, ctl: 2}, {enc: 1_000_000, imu: 9, ctl: 5})),
+            (2, st("estimator", 7, {enc: 100, imu: 5, ctl: 3}, {enc: 2_000_000, imu: 9, ctl: 6})),
+            (3, st("estimator", 7, {enc: 310, imu: 5, ctl: 4}, {enc: 4_000_000, imu: 9, ctl: 8}))],
+        f"{pre}/status/twin": [(1, st("twin", 8, {keys.CMD: 1}, {keys.CMD: 10})),
+                               (2, st("twin", 9, {keys.CMD: 5}, {keys.CMD: 50}))],
+        f"{pre}/status/controller": [(1, st("controller", 6, {keys.ESTIMATE: 4},
+                                            {keys.ESTIMATE: 40}))],
+        f"{pre}/{enc}": [(1, b"{}")],
+    }
+    assert _handler_times(msgs, pre) == {"estimator": {enc: {"messages": 300,
+                                                             "ns": 3_000_000}}}

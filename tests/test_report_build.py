@@ -202,3 +202,25 @@ def test_fmt_axis() -> None:
     assert fmt_axis(0.0123456, "x") == "12.35"
     assert fmt_axis(math.pi / 180, "theta") == "1.000"
     assert fmt_axis(None, "y") == "—" and fmt_axis(float("nan"), "y") == "—"
+
+
+def test_where_the_step_goes_per_node_and_key(tmp_path: Path) -> None:
+    """A distributed trial's handler times (meta["handlers"], from the nodes' status deltas)
+    in report.json per step and per message, and in report.md: 4 samples; the twin spent
+    400 us in 4 cmd messages -> 100 us a step and a message; the estimator 2 ms in 2 scans
+    -> 500 us a step, 1000 us a message; an in-process trial (no meta) has none."""
+    exp = parse_experiment(YAML.format(table="2", gates=""), "fake.yaml")
+    a, b = fake_result("csmc", "csmc"), fake_result("bfanftsmc", "bfanftsmc")
+    a.meta["handlers"] = {"twin": {"cmd/wheels": {"messages": 4, "ns": 400_000}},
+                          "estimator": {"sensors/lidar": {"messages": 2, "ns": 2_000_000}}}
+    rep = build_report(exp, list(exp.trials), [a, b], tmp_path, [None, None], figures=False)
+    h = rep["trials"][0]["node_handlers"]
+    assert h["twin"]["cmd/wheels"] == pytest.approx(
+        {"messages": 4, "us_per_step": 100.0, "us_per_message": 100.0})
+    assert h["estimator"]["sensors/lidar"] == pytest.approx(
+        {"messages": 2, "us_per_step": 500.0, "us_per_message": 1000.0})
+    assert rep["trials"][1]["node_handlers"] == {}
+    md = (tmp_path / "report.md").read_text()
+    assert "## Where the step goes" in md
+    assert "| csmc | estimator | sensors/lidar 500 |" in md
+    assert "| csmc | twin | cmd/wheels 100 |" in md

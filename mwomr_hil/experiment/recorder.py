@@ -55,7 +55,7 @@ from mcap.writer import CompressionType, Writer
 from ..msgs import keys
 from ..msgs.codec import DecodeError, decoder, schema_bytes, schema_name, time_to_ns
 from ..msgs.keys import Keys, topic_type
-from ..msgs.types import VERSION
+from ..msgs.types import VERSION, NodeStatus
 from .result import TrialResult
 
 _SEQ_MOD = 1 << 32
@@ -341,6 +341,38 @@ def _by_stamp(items: list[Any]) -> dict[int, Any]:
     return out
 
 
+def _handler_times(msgs: dict[str, list[tuple[int, bytes]]], prefix: str
+                   ) -> dict[str, dict[str, dict[str, int]]]:
+    """Per node and input key, the messages handled and the wall time in their handlers
+    [ns] during the recording: the last ``status/<node>`` recorded minus the first (their
+    ``msgs_in`` and ``handler_ns.<key>`` counters count over the node's life, which may span
+    several trials). The trial-control key is left out; so are nodes with one status."""
+    dec = decoder(NodeStatus)
+    pre = f"{prefix}/{keys.STATUS}/"
+    out: dict[str, dict[str, dict[str, int]]] = {}
+    for topic, items in msgs.items():
+        if not topic.startswith(pre) or len(items) < 2:
+            continue
+        try:
+            first, last = dec.decode(items[0][1]), dec.decode(items[-1][1])
+        except DecodeError:  # recorded as received: a malformed status is skipped
+            continue
+        if first.pid != last.pid:  # the node restarted during the recording
+            continue
+        node: dict[str, dict[str, int]] = {}
+        for k, v in last.counters.items():
+            if not k.startswith("handler_ns."):
+                continue
+            key = k[len("handler_ns."):]
+            ns = v - first.counters.get(k, 0)
+            n = last.msgs_in.get(key, 0) - first.msgs_in.get(key, 0)
+            if key != keys.TRIAL_CONTROL and n > 0:
+                node[key] = {"messages": n, "ns": ns}
+        if node:
+            out[topic[len(pre):]] = node
+    return out
+
+
 def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResult]:
     """Rebuild a trial from its MCAP file.
 
@@ -418,6 +450,9 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
     })
     if outcome is not None and "recorder_json" in outcome:
         meta_out["recorder"] = json.loads(outcome["recorder_json"])
+    handlers = _handler_times(msgs, prefix)
+    if handlers:
+        meta_out["handlers"] = handlers
     if outcome is not None and "nodes_json" in outcome:  # the twin's final counters
         twin_counters = json.loads(outcome["nodes_json"]).get("twin", {}).get("counters") or {}
         fc = {k: int(v) for k, v in twin_counters.items() if k.startswith("fault.")}

@@ -14,6 +14,9 @@
       #   "hosts": {node: {"offset_ns", "error_bound_ns", "latency_ns", "rtt_min_ns", ...}}
       #     (nodes: external, issue 6: each node's clock minus the manager's, measured before
       #     the trial; {} when the manager started the nodes itself, on its own host)
+      #   "node_handlers": {node: {key: {"messages", "us_per_step", "us_per_message"}}}
+      #     (distributed runs: the wall time in each node's handlers of each input key,
+      #     from its status counters; {} in process)
      }], ...}
 
 ``passed`` is null when the experiment has no gates. Non-finite numbers become null (JSON has
@@ -224,6 +227,37 @@ def _estimation_lines(report: Mapping[str, Any]) -> list[str]:
             "(`metrics_vs_estimate`).", ""] + _table(header, rows) + [""]
 
 
+def _node_handlers(result: TrialResult) -> dict[str, dict[str, dict[str, float]]]:
+    """Per node and input key of a distributed trial: messages handled, and the wall time
+    in their handlers per control step and per message [us] ({} in process)."""
+    steps = max(1, result.samples)
+    return {node: {key: {"messages": int(v["messages"]),
+                         "us_per_step": v["ns"] / steps / 1e3,
+                         "us_per_message": v["ns"] / max(1, v["messages"]) / 1e3}
+                   for key, v in sorted(keys_.items())}
+            for node, keys_ in sorted((result.meta.get("handlers") or {}).items())}
+
+
+def _handler_lines(report: Mapping[str, Any]) -> list[str]:
+    """The nodes' handler time per step, one row per trial and node (distributed runs)."""
+    rows = []
+    for t in report["trials"]:
+        for node, ks in (t.get("node_handlers") or {}).items():
+            parts = [f"{k} {v['us_per_step']:.0f}" for k, v in ks.items()
+                     if v["us_per_step"] >= 0.5]
+            if parts:
+                rows.append([t["label"], node, ", ".join(parts)])
+    if not rows:
+        return []
+    return ["## Where the step goes", "",
+            "Wall time inside each node's message handlers per control step [us], by input "
+            "key (the node's status counters `handler_ns.<key>`, over the trial). In lockstep "
+            "the stages wait for each other, so a step takes at least the twin's, the "
+            "estimator's and the controller's handler times plus the three hops; the "
+            "manager's recorder runs beside them.", ""] \
+        + _table(["trial", "node", "handler time per step [us], by input key"], rows) + [""]
+
+
 def _hosts_lines(report: Mapping[str, Any]) -> list[str]:
     """Clock offset and latency per external node (issue 6), one row per trial and node."""
     rows: list[list[str]] = []
@@ -332,6 +366,7 @@ def build_report(exp: ExperimentSpec, trials: Sequence[TrialSpec],
             "estimation": _estimation_stats(result),
             "metrics_vs_estimate": axis_stats(result.error("estimate")),
             "hosts": dict(result.meta.get("hosts") or {}),  # issue 6 (nodes: external)
+            "node_handlers": _node_handlers(result),  # where a step's time goes, per node
             "faults": [dict(f) for f in trial.plant.faults],  # plant.faults, as configured
             "fault_counters": dict(result.meta.get("fault_counters") or {}),  # what they did
             "repeat_group": trial.repeat_group,  # seeds: the controller this repeat is of
@@ -690,6 +725,7 @@ def render_markdown(exp: ExperimentSpec, trials: Sequence[TrialSpec],
     lines += _windows_lines(trials, report)
     lines += _estimation_lines(report)
     lines += _hosts_lines(report)
+    lines += _handler_lines(report)
     lines += ["## Wheel voltages", "",
               "Per wheel: max |u| of the applied (limited) voltage, its total variation per "
               "second Σ_k |u[k+1] − u[k]| / (t[N−1] − t[0]) (a chattering measure), and the "
