@@ -424,42 +424,34 @@ def distributed(exp: Any, trial: TrialSpec, work: Path, compose: tuple[str, ...]
     return res, cpu, path
 
 
-def handler_times(meta: dict[str, dict[str, str]]) -> dict[str, dict[str, int]]:
-    """[ns] wall time in each node's handlers per input key, from the nodes' final status
-    counters (``handler_ns.<key>``) in the MCAP's outcome metadata (the node's lifetime:
-    for a bench run, this trial and its few control messages)."""
-    nodes = json.loads((meta.get("mwomr.outcome") or {}).get("nodes_json", "{}"))
-    pre = "handler_ns."
-    return {n: {k[len(pre):]: int(v) for k, v in (st.get("counters") or {}).items()
-                if k.startswith(pre)} for n, st in nodes.items()}
-
-
-def handler_line(d: list[dict[str, dict[str, int]]], steps: int) -> str:
-    """Median wall time [us] per step in each node's handlers, by key, over runs."""
+def handler_line(d: list[dict[str, dict[str, dict[str, int]]]], steps: int) -> str:
+    """Median wall time [us] per step in each node's handlers, by key, over runs (each run's
+    ``TrialResult.meta["handlers"]``: the recorder's status deltas over the trial)."""
     out = []
     for node in sorted({n for x in d for n in x}):
         ks = sorted({k for x in d for k in x.get(node, {})})
-        med = {k: statistics.median(x.get(node, {}).get(k, 0) for x in d) for k in ks}
+        med = {k: statistics.median(x.get(node, {}).get(k, {}).get("ns", 0) for x in d)
+               for k in ks}
         parts = [f"{k} {med[k] / steps / 1e3:.0f}" for k in ks
-                 if k != keys.TRIAL_CONTROL and med[k] / steps >= 500]  # >= 0.5 us a step
+                 if med[k] / steps >= 500]  # >= 0.5 us a step
         if parts:
             out.append(f"{node}: {', '.join(parts)}")
     return "; ".join(out) + " us"
 
 
 def lockstep(exp: Any, trial: TrialSpec, work: Path, compose: tuple[str, ...] = ()
-             ) -> tuple[float, int, dict, dict[str, float], Path, dict[str, dict[str, int]]]:
-    """(per-step wall [s], steps, latency stats, CPU [s] per process, MCAP path, handler
-    time per node and key [ns]) of one lockstep trial over Zenoh."""
+             ) -> tuple[float, int, dict, dict[str, float], Path, dict[str, Any]]:
+    """(per-step wall [s], steps, latency stats, CPU [s] per process, MCAP path, messages
+    and handler time per node and key) of one lockstep trial over Zenoh."""
     res, cpu, path = distributed(exp, trial, work, compose)
     if res.faulted:
         raise SystemExit(f"lockstep trial faulted: {res.faulted}")
     from mwomr_hil.experiment.recorder import _scan
-    msgs, meta, _, _ = _scan(path)
+    msgs, _, _, _ = _scan(path)
     clock = [t for t, _ in msgs[keys.Keys(trial.robot_id).key(keys.CLOCK)]]
     per_step = (clock[-1] - clock[0]) / 1e9 / (len(clock) - 1)
     return (per_step, res.samples, res.meta.get("cmd_latency_ns") or {}, cpu, path,
-            handler_times(meta))
+            res.meta.get("handlers") or {})
 
 
 def main() -> None:
@@ -485,7 +477,7 @@ def main() -> None:
     ts = trial.control_period_ns / 1e9
 
     ring, traffic, steps, cpus, tcpus, csteps, ccpus = [], [], [], [], [], [], []
-    handlers: list[dict[str, dict[str, int]]] = []
+    handlers: list[dict[str, Any]] = []
     latency: dict = {}
     n = 0
     for _ in range(args.repeats):  # interleaved, so that all see the same machine load
