@@ -16,7 +16,8 @@ in the same run (prints; no asserts).
 * **baselines** (``bench_lockstep.py``), one round every control period: the bare 3-hop ring
   with the sizes of the messages the hops wait for, and the same-traffic ring (the trial's four
   processes and messages per step, no computation); round time p50 / p99, the floor of the
-  latency above.
+  latency above; the rounds longer than one period are the deadline misses the bare traffic
+  would have with no computation at all (a floor of the misses' target).
 """
 
 from __future__ import annotations
@@ -45,6 +46,13 @@ from mwomr_hil.msgs import keys  # noqa: E402
 def pct(xs: list[float], q: float) -> float:
     xs = sorted(xs)
     return xs[min(len(xs) - 1, int(q * len(xs)))]
+
+
+def over(rounds: list[float], period: float) -> str:
+    """The rounds longer than one period [s]: with no computation at all, the fraction of steps
+    whose command would miss the twin's next step (its deadline-miss rule)."""
+    n = sum(1 for r in rounds if r > period)
+    return f"over one period {n} of {len(rounds)} ({100.0 * n / max(len(rounds), 1):.2f} %)"
 
 
 def main() -> None:
@@ -84,9 +92,10 @@ def main() -> None:
           f"{steps} twin steps, "
           f"{res.samples} controller samples, faulted: {res.faulted}")
     print(f"bare 3-hop ring paced at {args.rate:g} Hz: p50 {statistics.median(base) * 1e3:.3f} ms,"
-          f" p99 {pct(base, 0.99) * 1e3:.3f} ms")
+          f" p99 {pct(base, 0.99) * 1e3:.3f} ms, {over(base, period)}")
     print(f"same-traffic ring paced at {args.rate:g} Hz: p50 "
-          f"{statistics.median(traffic) * 1e3:.3f} ms, p99 {pct(traffic, 0.99) * 1e3:.3f} ms")
+          f"{statistics.median(traffic) * 1e3:.3f} ms, p99 {pct(traffic, 0.99) * 1e3:.3f} ms, "
+          f"{over(traffic, period)}")
     print(f"CPU per step: {cpu_line([{k: v / max(steps, 1) for k, v in cpu.items()}])} "
           f"(2 cores: {2e6 / args.rate:.0f} us per step)")
     if lat:
