@@ -303,3 +303,51 @@ def test_timeouts_stall_s_is_settable() -> None:
     assert timeout(t, "stall_s") == 3.0
     (t,) = parse_experiment(y.replace("timeouts: {stall_s: 3}\n", ""), "st.yaml").trials
     assert timeout(t, "stall_s") == 10.0
+
+
+def test_exponent_numbers_are_numbers_in_the_free_sections_too() -> None:
+    # YAML 1.1 (PyYAML) reads 1e-4 and 6e0 (no dot) as strings; the schema accepted them but
+    # the sensor and estimator sections said "expected a number, got '1e-4'" (a reviewer's
+    # report) although 1e-4 is accel_bias_walk's own default. YAML 1.2 reads them as floats.
+    exp = parse_experiment(HEAD + textwrap.dedent("""\
+        robot: {Km: 8e-1}
+        plant:
+          sensors:
+            imu: {accel_bias_walk: 2e-4, gyro_noise_density: 1.0e-3}
+        estimator: {type: ekf, odom: {consistency_gate: 6e0}}
+        """), "x.yaml")
+    tr = exp.trials[0]
+    assert tr.plant.sensors["imu"] == {"accel_bias_walk": 2e-4, "gyro_noise_density": 1e-3}
+    assert tr.estimator["odom"]["consistency_gate"] == 6.0
+    assert isinstance(tr.estimator["odom"]["consistency_gate"], float)
+    # still strings: a quoted number, and words; ints stay ints
+    from mwomr_hil.yaml12 import safe_load
+    assert safe_load("a: '1e-4'\nb: 12\nc: 1e\nd: -2E+3\ne: .5e1") == \
+        {"a": "1e-4", "b": 12, "c": "1e", "d": -2000.0, "e": 5.0}
+
+
+def test_a_truncated_key_is_suggested_by_its_prefix() -> None:
+    # difflib alone proposed 'gyro_lsb' for 'gyro_nois' (shorter, so a higher ratio)
+    text, errs = errors_of("""\
+        plant:
+          sensors:
+            imu: {gyro_nois: 1e-3}
+        """)
+    assert errs == [f"{at(text, 'gyro_nois')}: plant.sensors.imu.gyro_nois: unknown key "
+                    f"(did you mean 'gyro_noise_density'?)"]
+    from mwomr_hil.hints import closest
+    assert closest("perod_s", ["period_s", "size_m"]) == "period_s"  # difflib, as before
+    assert closest("gy", ["gyro_lsb", "gyro_noise_density"]) is None  # too short to tell
+    assert closest("gyro", ["gyro_lsb", "gyro_noise_density"]) in ("gyro_lsb",
+                                                                   "gyro_noise_density")
+
+
+@pytest.mark.parametrize("depth", [3000, 20000])
+def test_absurdly_deep_nesting_is_a_config_error_not_a_traceback(depth: int) -> None:
+    # before: RecursionError out of PyYAML's composer (20000) or the schema's checks (3000)
+    text = HEAD + "description: " + "[" * depth + "]" * depth + "\n"
+    with pytest.raises(ConfigError) as ei:
+        parse_experiment(text, "x.yaml")
+    assert ei.value.errors == ["x.yaml: nested too deeply to read (lists or mappings inside "
+                               "each other thousands of levels deep); an experiment needs a "
+                               "few levels at most"]

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from ..yaml12 import safe_load
 from .errors import ProfileError
 from .protocol import DRIVERS_DIR
 
@@ -312,7 +313,7 @@ def load_profile(name_or_path: str | os.PathLike[str]) -> DriverProfile:
         raise ProfileError(f"driver profile {str(name_or_path)!r} not found (looked for {path}); "
                            f"available: {avail}") from None
     try:
-        data = yaml.safe_load(text)
+        data = safe_load(text)
     except yaml.YAMLError as exc:
         raise ProfileError(f"{path}: not valid YAML: {exc}") from exc
     return profile_from_dict(data, str(path))

@@ -28,6 +28,7 @@ import tempfile
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from ..hints import did_you_mean as _did_you_mean
 from .errors import ProfileError
 
 #: [s] the longest the bridge holds a command stamped for a sample it has not received yet
@@ -174,10 +175,6 @@ def _typed(at: str, v: Any, kind: str) -> list[str]:
     return [] if ok else [f"{at}: expected {what}, got {v!r}"]
 
 
-def _did_you_mean(word: Any, choices: Any) -> str:
-    import difflib
-    close = difflib.get_close_matches(str(word), sorted(choices), n=1, cutoff=0.6)
-    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 def _unknown(keys: Any, allowed: Any, at: str) -> list[str]:

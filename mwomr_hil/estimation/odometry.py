@@ -50,7 +50,6 @@ one).
 
 from __future__ import annotations
 
-import difflib
 import math
 import numbers
 from collections import Counter
@@ -60,6 +59,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from ..hints import did_you_mean
 from ..model.params import PAPER, RobotParams
 from ..plant.sensors import EncoderConfig, ImuConfig, SensorConfigError, _unknown_keys
 from .steps import StepSamples
@@ -87,8 +87,7 @@ class OdometryConfig:
         errs = _unknown_keys(m, cls.KEYS, where)
         heading = m.get("heading", cls.heading)
         if heading not in HEADINGS:
-            close = difflib.get_close_matches(str(heading), HEADINGS, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            hint = did_you_mean(heading, HEADINGS)
             errs.append(f"{where}.heading: unknown value {heading!r}{hint}; choose one of "
                         f"{', '.join(HEADINGS)}")
         pose = m.get("initial_pose")

@@ -58,7 +58,6 @@ YAML shape (all keys but ``name``, ``trajectory`` and ``controllers`` optional):
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import math
 import os
 import re
@@ -72,8 +71,10 @@ from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 from ..control import CONTROLLER_OPTIONS as _CONTROL_OPTIONS
 from ..control import CONTROLLER_PARAMS as _CONTROL_PARAMS
 from ..control import ParamError, check_params
+from ..hints import did_you_mean
 from ..model.params import PAPER, RobotParams
 from ..trajectory.base import TRAJECTORIES, TrajectoryError, make_trajectory
+from ..yaml12 import Loader
 from .spec import ControllerSpec, ExperimentSpec, Gates, MetricWindow, PlantSpec, TrialSpec
 
 __all__ = ["ConfigError", "load_experiment", "parse_experiment", "CONTROLLER_PARAMS",
@@ -150,8 +151,7 @@ class _Ctx:
 
 
 def _suggest(word: str, choices: Any) -> str:
-    close = difflib.get_close_matches(word, sorted(choices), n=1, cutoff=0.6)
-    return f" (did you mean {close[0]!r}?)" if close else ""
+    return did_you_mean(word, choices)
 
 
 class _Invalid:
@@ -815,7 +815,7 @@ def slug(text: str) -> str:
 
 def _compose(text: str, source: str) -> Node:
     try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        node = yaml.compose(text, Loader=Loader)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark else source
@@ -857,6 +857,15 @@ def load_experiment(path: str | os.PathLike[str]) -> ExperimentSpec:
 
 def parse_experiment(text: str, source: str = "<string>") -> ExperimentSpec:
     """Validate and build an experiment from YAML text (``source`` names it in messages)."""
+    try:
+        return _parse(text, source)
+    except RecursionError:  # PyYAML's composer and the checks recurse per level
+        raise ConfigError([f"{source}: nested too deeply to read (lists or mappings inside "
+                           "each other thousands of levels deep); an experiment needs a few "
+                           "levels at most"]) from None
+
+
+def _parse(text: str, source: str) -> ExperimentSpec:
     node = _compose(text, source)
     ctx = _Ctx(source)
     doc = _top().check(ctx, node, "")

@@ -41,7 +41,6 @@ floor is level (no gravity in the IMU's x, y).
 
 from __future__ import annotations
 
-import difflib
 import math
 from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
@@ -50,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from ..hints import did_you_mean
 from ..model.kinematics import quaternion_to_yaw, yaw_to_quaternion
 from ..model.params import PAPER, RobotParams
 
@@ -80,9 +80,7 @@ def _unknown_keys(cfg: Mapping[str, Any], allowed: Sequence[str], where: str) ->
     errs = []
     for k in cfg:
         if k not in allowed:
-            close = difflib.get_close_matches(str(k), list(allowed), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else \
-                f" (allowed: {', '.join(sorted(allowed))})"
+            hint = did_you_mean(k, allowed) or f" (allowed: {', '.join(sorted(allowed))})"
             errs.append(f"{where}.{k}: unknown key{hint}")
     return errs
 
