@@ -95,3 +95,33 @@ def test_report_command_errors_clearly(tmp_path: Path) -> None:
     # either the MCAP reader is not built yet, or it is and the file does not exist
     assert ("read_trial is not available" in p.stderr
             or "missing.mcap: no such file" in p.stderr), p.stderr
+
+
+def test_duration_is_checked_like_the_file_s_own(tmp_path: Path) -> None:
+    # a fault at 3-4 s: valid for the file's 5 s; with --duration 2.5 it could never fire.
+    # `check` rejected it in the file but `run --duration` ran it (and the report listed a
+    # fault that never acted); now both apply the same rule (config._cross_checks)
+    exp = tmp_path / "fault.yaml"
+    text = SMOKE.read_text().replace("\n  u_max: 7\n", "\n  u_max: 7\n  faults: [{type: "
+                                     "motor_gain, factor: 0.5, start_s: 3, end_s: 4}]\n")
+    exp.write_text(text)
+    line = next(i for i, ln in enumerate(text.splitlines(), 1) if "motor_gain" in ln)
+    assert cli("check", str(exp)).returncode == 0
+    p = cli("run", str(exp), "--out", str(tmp_path / "o"), "--inprocess", "--duration", "2.5")
+    assert p.returncode == 2, p.stderr
+    assert f"{exp}:{line}:" in p.stderr and "plant.faults[0].start_s: the fault starts at 3 s, " \
+        "at or after the end of the trial (duration_s = 2.5)" in p.stderr
+    assert "(checked with --duration 2.5 s in place of the file's duration_s)" in p.stderr
+    assert not (tmp_path / "o" / "report.json").exists()
+
+
+def test_an_unwritable_report_is_found_before_the_trials_run(tmp_path: Path) -> None:
+    # before: the trials ran, then build_report died with IsADirectoryError (exit 1, "a gate
+    # failed"), and the in-process results were lost
+    out = tmp_path / "o"
+    (out / "report.json").mkdir(parents=True)
+    p = cli("run", str(SMOKE), "--out", str(out), "--inprocess", "--jobs", "1")
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip() == (f"mwomr-hil run: --out {out}: {out}/report.json exists and is "
+                                "not a regular file (a directory?): the report cannot be "
+                                "written there; remove it or give another --out")

@@ -153,12 +153,38 @@ def select_trials(exp: ExperimentSpec, only: Sequence[str] | None,
     return dataclasses.replace(exp, trials=tuple(trials))
 
 
-def main(args: argparse.Namespace) -> int:
+def _unwritable(out: Path) -> str:
+    """Why the report cannot be written in ``out`` ('' if it can): one of its files is a
+    directory (or other non-file), or the directory takes no new file."""
+    import tempfile
+    for name in ("report.json", "report.md"):
+        p = out / name
+        if p.exists() and not p.is_file():
+            return (f"{p} exists and is not a regular file (a directory?): the report cannot "
+                    f"be written there; remove it or give another --out")
     try:
-        exp = load_experiment(args.experiment)
-        exp = select_trials(exp, args.only, args.duration)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".mwomr-write-test-"):
+            pass
+    except OSError as exc:
+        return (f"cannot write files in it ({exc.strerror or exc}); give a writable "
+                f"directory")
+    return ""
+
+
+def main(args: argparse.Namespace) -> int:
+    d = args.duration
+    if d is not None and not (d > 0 and d != float("inf")):
+        print(f"mwomr-hil run: --duration {d:g}: must be a finite number of seconds > 0",
+              file=sys.stderr)
+        return 2
+    try:  # the file checked with --duration in place of its duration_s (windows, gates, faults)
+        exp = load_experiment(args.experiment, duration_s=d)
+        exp = select_trials(exp, args.only, d)
     except ConfigError as exc:
         print(exc, file=sys.stderr)
+        if d is not None:
+            print(f"(checked with --duration {d:g} s in place of the file's duration_s)",
+                  file=sys.stderr)
         return 2
     jobs = args.jobs if args.jobs is not None else min(os.cpu_count() or 1,
                                                        max(len(exp.trials), 1))
@@ -171,6 +197,10 @@ def main(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"mwomr-hil run: --out {out}: cannot create the output directory "
               f"({exc.strerror or exc}); give a writable directory path", file=sys.stderr)
+        return 2
+    problem = _unwritable(out)
+    if problem:  # found now, not after the trials have run
+        print(f"mwomr-hil run: --out {out}: {problem}", file=sys.stderr)
         return 2
     if args.compose and args.inprocess:
         print("mwomr-hil run: --compose applies to the node processes, not to --inprocess",
@@ -203,8 +233,17 @@ def main(args: argparse.Namespace) -> int:
         print(f"mwomr-hil run: {exc}", file=sys.stderr)
         return 2
     from .report import build_report, exit_status
-    report = build_report(exp, list(exp.trials), results, out, mcaps,
-                          figures=not args.no_figures)
+    try:
+        report = build_report(exp, list(exp.trials), results, out, mcaps,
+                              figures=not args.no_figures)
+    except OSError as exc:  # e.g. the disk filled up while the trials ran
+        logs = [m for m in mcaps if m]
+        print(f"mwomr-hil run: cannot write the report: {exc.filename or out}: "
+              f"{exc.strerror or exc}. {len(results)} trial(s) ran"
+              + (f"; their MCAP logs are in {out}: once the problem is fixed, `mwomr-hil "
+                 f"report {out}/*.mcap --out {out}` writes the report from them" if logs else
+                 "; fix the problem and run again"), file=sys.stderr)
+        return 2
     status = exit_status(results, report)
     for t in report["trials"]:
         verdict = {True: "passed", False: "FAILED", None: "no gates"}[t["passed"]]

@@ -833,8 +833,10 @@ def _compose(text: str, source: str) -> Node:
     return node
 
 
-def load_experiment(path: str | os.PathLike[str]) -> ExperimentSpec:
-    """Read, validate and build an experiment YAML.
+def load_experiment(path: str | os.PathLike[str],
+                    duration_s: float | None = None) -> ExperimentSpec:
+    """Read, validate and build an experiment YAML (``duration_s``: see
+    :func:`parse_experiment`).
 
     Raises
     ------
@@ -852,23 +854,28 @@ def load_experiment(path: str | os.PathLike[str]) -> ExperimentSpec:
     except UnicodeDecodeError as exc:
         raise ConfigError([f"{source}: not a text (UTF-8) file: byte {exc.start} is "
                            f"{data[exc.start]:#04x}"]) from None
-    return parse_experiment(text, source)
+    return parse_experiment(text, source, duration_s)
 
 
-def parse_experiment(text: str, source: str = "<string>") -> ExperimentSpec:
-    """Validate and build an experiment from YAML text (``source`` names it in messages)."""
+def parse_experiment(text: str, source: str = "<string>",
+                     duration_s: float | None = None) -> ExperimentSpec:
+    """Validate and build an experiment from YAML text (``source`` names it in messages).
+    ``duration_s`` replaces the file's ``duration_s`` *before* the checks that depend on it
+    (windows, pass gates, faults that start after the end), as ``run --duration`` does."""
     try:
-        return _parse(text, source)
+        return _parse(text, source, duration_s)
     except RecursionError:  # PyYAML's composer and the checks recurse per level
         raise ConfigError([f"{source}: nested too deeply to read (lists or mappings inside "
                            "each other thousands of levels deep); an experiment needs a few "
                            "levels at most"]) from None
 
 
-def _parse(text: str, source: str) -> ExperimentSpec:
+def _parse(text: str, source: str, duration_s: float | None) -> ExperimentSpec:
     node = _compose(text, source)
     ctx = _Ctx(source)
     doc = _top().check(ctx, node, "")
+    if duration_s is not None and isinstance(doc, dict):
+        doc["duration_s"] = float(duration_s)
     _cross_checks(ctx, doc)
     _check_subsections(ctx, doc)
     if ctx.errors:
