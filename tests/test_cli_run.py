@@ -125,3 +125,16 @@ def test_an_unwritable_report_is_found_before_the_trials_run(tmp_path: Path) -> 
     assert p.stderr.strip() == (f"mwomr-hil run: --out {out}: {out}/report.json exists and is "
                                 "not a regular file (a directory?): the report cannot be "
                                 "written there; remove it or give another --out")
+
+
+def test_realtime_with_inprocess_is_refused(tmp_path: Path) -> None:
+    # the in-process runner has one clock: it ran a realtime trial in lockstep, silently,
+    # and the report still said "mode realtime"
+    exp = tmp_path / "rt.yaml"
+    exp.write_text(SMOKE.read_text().replace("mode: lockstep", "mode: realtime"))
+    assert cli("check", str(exp)).returncode == 0
+    p = cli("run", str(exp), "--out", str(tmp_path / "o"), "--inprocess")
+    assert p.returncode == 2, p.stderr
+    assert "mode: realtime (trials " in p.stderr and "Drop --inprocess, or set mode: lockstep" \
+        in p.stderr
+    assert not (tmp_path / "o" / "report.json").exists()

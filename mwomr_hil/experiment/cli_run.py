@@ -210,6 +210,13 @@ def main(args: argparse.Namespace) -> int:
         print("mwomr-hil run: --rt-priority applies to the processes of a distributed run "
               "(the nodes, the manager), not to --inprocess", file=sys.stderr)
         return 2
+    realtime = [t.name for t in exp.trials if t.mode == "realtime"]
+    if realtime and args.inprocess:  # the in-process runner has one clock: it is lockstep
+        print(f"mwomr-hil run: {exp.source}: mode: realtime (trials {', '.join(realtime)}) "
+              "needs the node processes, each on its own clock; --inprocess would run them "
+              "in lockstep and report other numbers. Drop --inprocess, or set mode: lockstep "
+              "for an in-process sweep", file=sys.stderr)
+        return 2
     backend = BACKENDS["inprocess" if args.inprocess else "distributed"]
     if not args.inprocess:
         import functools
