@@ -351,3 +351,47 @@ def test_absurdly_deep_nesting_is_a_config_error_not_a_traceback(depth: int) -> 
     assert ei.value.errors == ["x.yaml: nested too deeply to read (lists or mappings inside "
                                "each other thousands of levels deep); an experiment needs a "
                                "few levels at most"]
+
+
+@pytest.mark.parametrize("points", [[[0, 0], [0, 0], [0, 0]], [[0, 0], [1, 1], [2, 2]]])
+def test_a_polygon_without_area_is_refused(points: list) -> None:
+    # before: accepted, and the walls of a room that encloses nothing were ray-cast
+    for section in ("walls: {type: polygon, points: %s}" % points,
+                    "obstacles: [{type: polygon, points: %s}]" % points):
+        text, errs = errors_of(f"""\
+            plant:
+              sensors:
+                map: {{{section}}}
+            """)
+        key = "walls" if section.startswith("walls") else "obstacles[0]"
+        assert [e.split(": ", 1)[1] for e in errs] == [
+            f"plant.sensors.map.{key}.points: the polygon encloses no area (its corners are "
+            f"repeated or on one line): give >= 3 corners that are not collinear"], errs
+
+
+def test_a_reference_outside_the_room_or_through_an_obstacle_is_warned_about() -> None:
+    # the circle (radius 0.5 m about the origin, starting at (0.5, 0)) against a room at
+    # x, y in [5, 6] (so every sample is outside) and a 0.3 m box centred on the start
+    # point: the path is inside the box while |y| < 0.15 near x = 0.5, i.e. for
+    # asin(0.15 / 0.5) / pi = 9.7 % of each turn, i.e. "10%"
+    exp = parse_experiment(HEAD.replace("{type: lemniscate}", "{type: circle, radius_m: 0.5, "
+                                        "period_s: 20}") + textwrap.dedent("""\
+        duration_s: 20
+        plant:
+          sensors:
+            map:
+              walls: {type: rectangle, x_min: 5, x_max: 6, y_min: 5, y_max: 6}
+              obstacles: [{type: box, center: [0.5, 0], size: [0.3, 0.3]}]
+        """), "x.yaml")
+    mw = [w for w in exp.warnings if "plant.sensors.map" in w]
+    assert len(mw) == 3, exp.warnings
+    assert "outside the room's walls (plant.sensors.map.walls) for 100% of the trial, first " \
+           "at t = 0.00 s, (x, y) = (0.50, 0.00) m" in mw[1]
+    assert "inside an obstacle (plant.sensors.map.obstacles) for 10% of the trial" in mw[2]
+    assert mw[0].startswith("trajectory: the robot starts at (x, y) = (0.50, 0.00) m")
+    # the default room holds the default lemniscate: no such warning; nor with ideal sensors
+    assert not [w for w in parse_experiment(HEAD, "x.yaml").warnings if "map" in w]
+    ideal = parse_experiment(HEAD + "estimator: {type: passthrough}\nplant: {sensors: {map: "
+                             "{walls: {type: rectangle, x_min: 5, x_max: 6, y_min: 5, "
+                             "y_max: 6}}}}\n", "x.yaml")
+    assert not [w for w in ideal.warnings if "map" in w]

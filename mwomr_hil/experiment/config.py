@@ -964,6 +964,45 @@ def _cross_checks(ctx: _Ctx, doc: Any) -> None:
         seen[tname] = i
 
 
+def _map_warnings(trajectory: Any, plant: PlantSpec, doc: dict[str, Any]) -> list[str]:
+    """Where the reference leaves the room of the lidar model (``plant.sensors.map``) or runs
+    into one of its obstacles (sampled as :func:`_reference_warnings` does). Only where the
+    sensor models run (the EKF and odometry estimators): a simulated scan from outside the
+    walls sees none of what the scan fit expects, and a path through an obstacle is one the
+    robot cannot drive."""
+    from ..estimation.pluggable import estimator_type
+    from ..nodes.placeholder import IDEAL_SENSOR_ESTIMATORS
+    from ..plant.sensors import RoomMap, SensorConfigError
+    if estimator_type(dict(doc.get("estimator") or {})) in IDEAL_SENSOR_ESTIMATORS:
+        return []
+    duration = doc.get("duration_s", TrialSpec.duration_s)
+    if not _ok(duration):
+        return []
+    try:
+        room = RoomMap.from_config(dict(plant.sensors).get("map"), "plant.sensors.map")
+    except SensorConfigError:  # reported by the section's own check
+        return []
+    n = int(min(duration * 100.0, 20000)) + 1
+    t = np.linspace(0.0, duration, n)
+    p = trajectory.sample_many(t)[0]
+    inside, clear = room.free(p[:, 0:2])
+    out = []
+    x0, y0 = (float(v) for v in np.asarray(trajectory.start_pose(), dtype=float)[0:2])
+    if not all(a[0] for a in room.free(np.array([[x0, y0]]))):
+        out.append(f"trajectory: the robot starts at (x, y) = ({x0:.2f}, {y0:.2f}) m (the "
+                   f"reference's start + start_offset), outside the room's walls or inside an "
+                   f"obstacle of plant.sensors.map: move the map or the start")
+    for ok, what in ((inside, "outside the room's walls (plant.sensors.map.walls)"),
+                     (clear, "inside an obstacle (plant.sensors.map.obstacles)")):
+        if not ok.all():
+            k = int(np.argmin(ok))
+            out.append(f"trajectory: the reference is {what} for {np.count_nonzero(~ok) / n:.0%}"
+                       f" of the trial, first at t = {float(t[k]):.2f} s, (x, y) = "
+                       f"({float(p[k, 0]):.2f}, {float(p[k, 1]):.2f}) m: move or resize the map "
+                       f"or the trajectory (its center, size, start_offset)")
+    return out
+
+
 def _reference_warnings(trajectory: Any, robot: RobotParams, plant: PlantSpec,
                         doc: dict[str, Any]) -> list[str]:
     """What the reference asks of the actuators: the nominal feedforward voltage (Eq. 19
@@ -1088,6 +1127,7 @@ def _build(ctx: _Ctx, doc: dict[str, Any], raw: dict[str, Any]) -> ExperimentSpe
     except ValueError as exc:
         ctx.err_at("plant.disturbances" if pl["disturbances"] else "plant", str(exc))
     all_warnings: list[str] = list(_reference_warnings(trajectory, robot, plant, doc))
+    all_warnings += _map_warnings(trajectory, plant, doc)
     common = {k: doc[k] for k in ("control_rate_hz", "physics_rate_hz", "duration_s", "mode",
                                   "feedback", "estimator", "timeouts", "robot_id") if k in doc}
     trials = []

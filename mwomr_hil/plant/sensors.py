@@ -207,6 +207,8 @@ class RoomMap:
     segments: np.ndarray
     walls: np.ndarray
     config: dict[str, Any] = field(default_factory=dict, compare=False)
+    #: the corners of each obstacle that encloses an area (boxes, polygons; not segments)
+    obstacle_polygons: tuple[np.ndarray, ...] = field(default=(), compare=False)
 
     #: the default room: 4 m x 3 m, centred on the origin (the default lemniscate spans
     #: x in [-1, 1] m, y in [-0.5, 0.5] m, so the walls stay 0.9 m or more from the path)
@@ -240,6 +242,7 @@ class RoomMap:
                               allow=("rectangle", "polygon"))
         segs = [] if walls is None else [_polygon_segments(walls)]
         obstacles = m.get("obstacles", []) or []
+        polys: list[np.ndarray] = []
         if not isinstance(obstacles, (list, tuple)):
             errs.append(f"{where}.obstacles: expected a list of shapes, got {obstacles!r}")
             obstacles = []
@@ -252,11 +255,12 @@ class RoomMap:
                 segs.append(pts.reshape(1, 4))
             else:
                 segs.append(_polygon_segments(pts))
+                polys.append(pts)
         if errs:
             raise SensorConfigError(errs)
         out = {"walls": dict(m.get("walls", cls.DEFAULT_WALLS)),
                "obstacles": [dict(o) for o in obstacles]}
-        return cls(np.vstack(segs), walls, out)
+        return cls(np.vstack(segs), walls, out, tuple(polys))
 
     def to_config(self) -> dict[str, Any]:
         """The YAML-able description this map was built from."""
@@ -266,12 +270,15 @@ class RoomMap:
     # ---------------------------------------------------------------- queries
     def contains(self, x: float, y: float) -> bool:
         """True if (x, y) is inside the wall polygon (even-odd rule)."""
-        px, py = self.walls[:, 0], self.walls[:, 1]
-        qx, qy = np.roll(px, -1), np.roll(py, -1)
-        crosses = ((py > y) != (qy > y))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xi = px + (y - py) * (qx - px) / (qy - py)
-        return bool(np.count_nonzero(crosses & (x < xi)) % 2 == 1)
+        return bool(_inside(self.walls, np.array([[x, y]], dtype=float))[0])
+
+    def free(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For points (N, 2) [m]: (inside the walls, inside no obstacle), two (N,) bools."""
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        clear = np.ones(len(xy), dtype=bool)
+        for poly in self.obstacle_polygons:
+            clear &= ~_inside(poly, xy)
+        return _inside(self.walls, xy), clear
 
     @property
     def center(self) -> np.ndarray:
@@ -283,6 +290,17 @@ class RoomMap:
         """Distance [m] from ``origin`` (2,) along each global direction in ``angles`` (B,)
         [rad] to the nearest segment; ``inf`` where nothing is hit within ``max_range``."""
         return _raycast(self._columns, origin, angles, max_range)  # type: ignore[attr-defined]
+
+
+def _inside(poly: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(N,) bool: the points (N, 2) inside the closed polygon (K, 2), even-odd rule."""
+    px, py = poly[:, 0], poly[:, 1]
+    qx, qy = np.roll(px, -1), np.roll(py, -1)
+    x, y = xy[:, 0:1], xy[:, 1:2]  # (N, 1) against the K edges
+    crosses = (py > y) != (qy > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xi = px + (y - py) * (qx - px) / (qy - py)
+    return np.count_nonzero(crosses & (x < xi), axis=1) % 2 == 1
 
 
 def _pair(v: Any, key: str, errs: list[str]) -> tuple[float, float] | None:
@@ -366,6 +384,14 @@ def _shape_points(shape: Any, key: str, errs: list[str],
     if kind == "segment" and np.allclose(arr[0], arr[1]):
         errs.append(f"{key}.points: the segment has zero length")
         return None
+    if kind == "polygon":  # shoelace area: repeated or collinear corners enclose nothing
+        x, y = arr[:, 0], arr[:, 1]
+        area = 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+        span = float(np.ptp(arr, axis=0).max())
+        if not area > 1e-9 * max(span * span, 1e-12):
+            errs.append(f"{key}.points: the polygon encloses no area (its corners are repeated "
+                        f"or on one line): give >= 3 corners that are not collinear")
+            return None
     return arr
 
 
