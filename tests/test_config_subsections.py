@@ -395,3 +395,23 @@ def test_a_reference_outside_the_room_or_through_an_obstacle_is_warned_about() -
                              "{walls: {type: rectangle, x_min: 5, x_max: 6, y_min: 5, "
                              "y_max: 6}}}}\n", "x.yaml")
     assert not [w for w in ideal.warnings if "map" in w]
+
+
+def test_faults_that_cannot_act_are_refused() -> None:
+    # a supply sag to 9 V under a 7 V actuator limit changed nothing (faults.py takes the
+    # min) yet the report listed it; a delay of 1e300 s overflowed int(round(delay * 1e9))
+    # when the trial ran (OverflowError, exit 1) though `check` had passed it
+    text, errs = errors_of("""\
+        duration_s: 5
+        plant:
+          u_max: 7
+          faults:
+            - {type: supply_sag, u_max: 9, start_s: 1}
+            - {type: command_delay, delay_s: 1e300, start_s: 1}
+            - {type: supply_sag, u_max: 6.5, start_s: 1}
+        """)
+    assert errs == [
+        f"{at(text, '9, start_s')}: plant.faults[0].u_max: 9 V is not below the actuator limit "
+        f"(u_max = 7 V): the sag would change nothing; give a value < 7",
+        f"{at(text, '1e300')}: plant.faults[1].delay_s: 1e+300 s is not shorter than the trial "
+        f"(duration_s = 5): no command would arrive; give a shorter delay"]

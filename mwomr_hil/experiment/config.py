@@ -1039,8 +1039,8 @@ def _reference_warnings(trajectory: Any, robot: RobotParams, plant: PlantSpec,
     return []
 
 
-def _fault_windows(ctx: _Ctx, plant: PlantSpec, doc: dict[str, Any], taken: set[str]
-                   ) -> tuple[MetricWindow, ...]:
+def _fault_windows(ctx: _Ctx, plant: PlantSpec, doc: dict[str, Any], taken: set[str],
+                   u_max: float = math.inf) -> tuple[MetricWindow, ...]:
     """Check ``plant.faults`` against the plant (mwomr_hil.plant.faults) and the trial, and
     give each fault a metric window over its active time (``fault1-motor_gain`` ...), unless
     ``windows`` already has one of that name."""
@@ -1062,6 +1062,14 @@ def _fault_windows(ctx: _Ctx, plant: PlantSpec, doc: dict[str, Any], taken: set[
             ctx.err_at(p + ".start_s", f"the fault starts at {_fmt(f.start_ns / 1e9)} s, at or "
                                        f"after the end of the trial (duration_s = "
                                        f"{_fmt(duration)})")
+        if f.type == "supply_sag" and f.value >= u_max:
+            ctx.err_at(p + ".u_max", f"{_fmt(f.value)} V is not below the actuator limit "
+                                     f"(u_max = {_fmt(u_max)} V): the sag would change "
+                                     f"nothing; give a value < {_fmt(u_max)}")
+        if f.type == "command_delay" and _ok(duration) and f.value >= duration:
+            ctx.err_at(p + ".delay_s", f"{_fmt(f.value)} s is not shorter than the trial "
+                                       f"(duration_s = {_fmt(duration)}): no command would "
+                                       f"arrive; give a shorter delay")
         kind = estimator_type(dict(doc.get("estimator") or {}))
         if f.type in SENSOR_TYPES and kind in IDEAL_SENSOR_ESTIMATORS:
             ctx.err_at(p + ".type", f"a {f.type} fault acts on the sensor models, which run "
@@ -1113,7 +1121,8 @@ def _build(ctx: _Ctx, doc: dict[str, Any], raw: dict[str, Any]) -> ExperimentSpe
 
     windows = tuple(MetricWindow(w["name"], w.get("start_s", 0.0), w.get("end_s"))
                     for w in doc.get("windows", [])) or (MetricWindow("whole"),)
-    windows += _fault_windows(ctx, plant, doc, {w.name for w in windows})
+    windows += _fault_windows(ctx, plant, doc, {w.name for w in windows},
+                              float(robot.u_max if plant.u_max is None else plant.u_max))
     g = doc.get("pass")
     gates = None if g is None else Gates(after_s=g.get("after_s", 0.0),
                                          maxe=dict(g.get("maxe", {})),
