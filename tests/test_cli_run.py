@@ -80,7 +80,13 @@ def test_only_and_duration_and_a_failed_gate(tmp_path: Path) -> None:
     rep = json.loads((out / "report.json").read_text())
     assert [(t["name"], t["samples"], t["passed"]) for t in rep["trials"]] == [
         ("csmc", 200, False)]  # 2 s at 100 Hz
-    assert any(r.startswith("rmse x = ") for r in rep["trials"][0]["gates_reasons"])
+    reasons = rep["trials"][0]["gates_reasons"]
+    # in the units of report.md (mm, deg), not SI: the bound of 1e-9 m is 1e-06 mm
+    assert [r for r in reasons if r.startswith("rmse x = ")] == [
+        r for r in reasons if r.endswith(" mm > 1e-06 mm (t >= 1 s)")], reasons
+    assert any(r.startswith("rmse x = ") for r in reasons)
+    # and the console says why, not only "FAILED"
+    assert f"  csmc: FAILED ({'; '.join(reasons)})" in p.stderr
 
 
 def test_unknown_only_exits_2_listing_trials(tmp_path: Path) -> None:

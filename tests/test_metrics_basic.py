@@ -135,7 +135,8 @@ def test_gates_pass_and_fail_with_reasons() -> None:
     assert m["gated"]["after_s"] == 0.15
     passed, reasons = evaluate_gates(m, r, g)
     assert passed is False
-    assert len(reasons) == 1 and "maxe y" in reasons[0] and "0.02" in reasons[0]
+    # in report.md's units: 0.02 m = 20 mm against 0.01 m = 10 mm
+    assert reasons == ["maxe y = 20 mm > 10 mm (t >= 0.15 s)"]
     ok = Gates(after_s=0.15, maxe={"x": 0.001, "y": 0.03}, rmse={"theta": 0.1})
     assert evaluate_gates(m, r, ok) == (True, [])
     # the same when the metrics carry no precomputed gated window

@@ -256,7 +256,8 @@ def main(args: argparse.Namespace) -> int:
         verdict = {True: "passed", False: "FAILED", None: "no gates"}[t["passed"]]
         if t.get("faulted"):
             verdict = "FAULTED"
-        print(f"  {t['name']}: {verdict}", file=sys.stderr)
+        why = "; ".join(t.get("gates_reasons") or []) if t["passed"] is False else ""
+        print(f"  {t['name']}: {verdict}" + (f" ({why})" if why else ""), file=sys.stderr)
     print(f"report: {out / 'report.md'} (json: {out / 'report.json'}); "
           f"{len(results)} trial(s) in {time.perf_counter() - t0:.1f} s; exit {status}")
     return status

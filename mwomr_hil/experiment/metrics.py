@@ -165,11 +165,16 @@ def evaluate_gates(metrics: dict[str, Any], result: TrialResult,
     for kind, bounds in (("maxe", gates.maxe), ("rmse", gates.rmse)):
         for ax, bound in bounds.items():
             val = gated[ax][kind]
-            if val is None or not val <= bound:
-                reasons.append(f"{kind} {ax} = {val:.6g} > {bound:.6g} "
+            if val is None or not val <= bound:  # in the report's units: mm, deg
+                reasons.append(f"{kind} {ax} = {_mm_deg(ax, val)} > {_mm_deg(ax, bound)} "
                                f"(t >= {gates.after_s:g} s)" if val is not None else
                                f"{kind} {ax}: no value")
     return not reasons, reasons
+
+
+def _mm_deg(axis: str, v: float) -> str:
+    """An error on ``axis`` (x, y [m]; theta [rad]) as report.md shows it (mm, deg)."""
+    return f"{math.degrees(v):.4g} deg" if axis == "theta" else f"{v * 1e3:.4g} mm"
 
 
 __all__ = ["AXES", "PAPER_EPS", "axis_stats", "band_entry_time", "compute_metrics",
