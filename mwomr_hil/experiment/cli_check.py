@@ -15,7 +15,8 @@ from .config import ConfigError, load_experiment
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("experiments", nargs="+", metavar="EXP.yaml", help="experiment file(s)")
     p.add_argument("--strict", action="store_true", help="exit 1 when there are warnings")
-    p.add_argument("-q", "--quiet", action="store_true", help="print problems only")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="print problems only: errors and warnings, not the OK lines")
 
 
 def main(args: argparse.Namespace) -> int:
