@@ -234,7 +234,7 @@ def test_wrong_vector_lengths_both_reported() -> None:
 
 # ------------------------------------------------------------------ out of range
 @pytest.mark.parametrize("extra, key, expect", [
-    ("control_rate_hz: 0", "control_rate_hz", "must be > 0 [Hz], got 0"),
+    ("control_rate_hz: 0", "control_rate_hz", "must be >= 1 [Hz], got 0"),
     ("duration_s: -1", "duration_s", "must be > 0 [s], got -1"),
     ("physics_rate_hz: 250", "physics_rate_hz",
      "physics_rate_hz (250 Hz) must be an integer multiple of control_rate_hz (100 Hz)"),

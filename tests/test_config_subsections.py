@@ -415,3 +415,23 @@ def test_faults_that_cannot_act_are_refused() -> None:
         f"(u_max = 7 V): the sag would change nothing; give a value < 7",
         f"{at(text, '1e300')}: plant.faults[1].delay_s: 1e+300 s is not shorter than the trial "
         f"(duration_s = 5): no command would arrive; give a shorter delay"]
+
+
+@pytest.mark.parametrize("body, message", [
+    # each was accepted by check and then failed inside the trial (exit 1): OverflowError in
+    # the estimator at 0.001 Hz, NaN from the twin's state with 1e308 N m or a 1e308 gain
+    ("control_rate_hz: 0.001\nphysics_rate_hz: 1\n",
+     "control_rate_hz: must be >= 1 [Hz], got 0.001"),
+    ("physics_rate_hz: 2e6\n", "physics_rate_hz: must be <= 1e+06 [Hz], got 2e+06"),
+    ("plant: {disturbances: [{type: constant, value: 1e308}]}\n",
+     "plant.disturbances[0].value: must be <= 1000 [N m], got 1e+308"),
+    ("plant: {faults: [{type: motor_gain, factor: 1e308, start_s: 1}]}\n",
+     "plant.faults[0].factor: must be <= 10, got 1e+308"),
+    # 1e12 s (31700 years) at 1 kHz ran, growing its per-step lists until stopped
+    ("duration_s: 1e12\n", "duration_s: duration_s (1e+12 s) at physics_rate_hz (1000 Hz) is "
+                           "1e+15 physics steps, more than 1e+09 (~12 days at 1 kHz): shorten "
+                           "the trial"),
+])
+def test_values_no_trial_can_run_are_refused_at_load(body: str, message: str) -> None:
+    text, errs = errors_of(body)
+    assert [e.split(": ", 1)[1] for e in errs] == [message], errs

@@ -546,8 +546,18 @@ def _trajectory_variants() -> dict[str, dict[str, Schema]]:
 _PER_WHEEL = "per wheel (1..4)"
 
 
+#: the most physics steps a trial may have (a trial keeps per-step arrays: 1e9 steps is
+#: already tens of GB; 11.6 days at 1 kHz)
+MAX_PHYSICS_STEPS = 1e9
+
+#: [N m] the largest disturbance torque accepted: ~200 times the paper's motors' stall torque
+#: (Km u_max = 5.6 N m); beyond it the twin's state overflows to NaN mid-trial
+MAX_TORQUE = 1000.0
+
+
 def _wheel(**bounds: float) -> Vec:
-    return Vec(4, Num(unit="N m", **bounds), broadcast=True, what=_PER_WHEEL)
+    b = {"ge": -MAX_TORQUE, "le": MAX_TORQUE, **bounds}
+    return Vec(4, Num(unit="N m", **b), broadcast=True, what=_PER_WHEEL)
 
 
 #: keys of each disturbance component type (torque on the wheels, [N m], spec (10)).
@@ -781,8 +791,8 @@ TOP = Map({
     "robot": _ROBOT,
     "trajectory": None,  # filled in by _top() (trajectory types are looked up at load time)
     "controllers": Seq(_ControllerEntry(), min_len=1),
-    "control_rate_hz": Num(gt=0, unit="Hz"),
-    "physics_rate_hz": Num(gt=0, unit="Hz"),
+    "control_rate_hz": Num(ge=1, le=1e5, unit="Hz"),
+    "physics_rate_hz": Num(ge=1, le=1e6, unit="Hz"),
     "duration_s": Num(gt=0, unit="s"),
     "mode": Str(choices=("lockstep", "realtime")),
     "nodes": Str(choices=("managed", "external")),
@@ -913,6 +923,12 @@ def _cross_checks(ctx: _Ctx, doc: Any) -> None:
                    f"period {int(round(1e9 / ctrl))} ns is not a whole number of microseconds "
                    "(the MCU clock counts us); choose a rate such as 100, 200, 250, 500 or "
                    "1000 Hz")
+    if _ok(phys) and _ok(duration) and duration * phys > MAX_PHYSICS_STEPS:
+        ctx.err_at("duration_s" if "duration_s" in doc else "physics_rate_hz",
+                   f"duration_s ({_fmt(duration)} s) at physics_rate_hz ({_fmt(phys)} Hz) is "
+                   f"{duration * phys:.3g} physics steps, more than {MAX_PHYSICS_STEPS:.0e} "
+                   f"(~{MAX_PHYSICS_STEPS / 1000 / 86400:.0f} days at 1 kHz): shorten the "
+                   f"trial")
     if _ok(ctrl) and _ok(duration) and duration * ctrl < 1:
         ctx.err_at("duration_s", f"duration_s ({_fmt(duration)} s) is shorter than one control "
                                  f"period ({_fmt(1 / ctrl)} s)")

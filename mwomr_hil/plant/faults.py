@@ -145,7 +145,7 @@ def parse_fault(index: int, raw: Mapping[str, Any], where: str = "plant.faults")
         wheels = tuple(sorted(int(v) - 1 for v in w))
     value, sensor = 0.0, ""
     if kind == "motor_gain":
-        value = _num(d, "factor", at, ge=0.0)
+        value = _num(d, "factor", at, ge=0.0, le=10.0)  # > 10: no plausible motor
     elif kind == "supply_sag":
         value = _num(d, "u_max", at, gt=0.0)
     elif kind == "command_drop":
