@@ -96,7 +96,7 @@ def test_case1_peak_errors_bfanftsmc_not_smallest():
 # ----------------------------------------------------------------------- claim 2 (Case 1)
 def test_case1_chattering_holds_only_with_linear_zone():
     """Spec 8.2: the paper variant's TV(u) is the sampled limit cycle of sig(edot)^(1/3) in
-    u_eq (measured 320.5 V/s, more than CSMC's 271.1; TV(u_bf) 0.03 V/s); the linear zone
+    u_eq (measured 321.6 V/s, more than CSMC's 271.1; TV(u_bf) 0.03 V/s); the linear zone
     removes it (1.0 V/s), the only change between the two trials."""
     r, m = run(CASE1, "bfanftsmc")
     r_lz, m_lz = run(CASE1_FIXES, "bfanftsmc+lz")
