@@ -428,6 +428,8 @@ def test_faults_that_cannot_act_are_refused() -> None:
     ("plant: {faults: [{type: motor_gain, factor: 1e308, start_s: 1}]}\n",
      "plant.faults[0].factor: must be <= 10, got 1e+308"),
     # 1e12 s (31700 years) at 1 kHz ran, growing its per-step lists until stopped
+    # accepted by the schema, then refused by every runner (the trial faulted)
+    ("plant: {type: hardware}\n", "plant.type: unknown value 'hardware'; choose one of twin"),
     ("duration_s: 1e12\n", "duration_s: duration_s (1e+12 s) at physics_rate_hz (1000 Hz) is "
                            "1e+15 physics steps, more than 1e+09 (~12 days at 1 kHz): shorten "
                            "the trial"),

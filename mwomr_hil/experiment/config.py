@@ -619,7 +619,7 @@ _ROBOT = Map({"params": Str(choices=tuple(ROBOT_PRESETS)), "R": _POS("m"), "L": 
 
 _SCALE = lambda: Vec(4, Num(gt=0), broadcast=True, expand=True, what=_PER_WHEEL)  # noqa: E731
 _PLANT = Map({
-    "type": Str(choices=("twin", "hardware")),
+    "type": Str(choices=("twin",)),  # the real robot: behind the bridge (docs/bridge.md 4)
     "via": Str(choices=("direct", "can", "serial")),
     "mismatch": Map({"J_scale": _SCALE(), "b_scale": _SCALE(), "Km_scale": _SCALE()}),
     "disturbances": Seq(Tagged(DISTURBANCE_FIELDS, common={"wheels": _Wheels()},

@@ -27,7 +27,7 @@ class ControllerSpec:
 
 @dataclass(frozen=True)
 class PlantSpec:
-    type: str = "twin"  # "twin" (virtual plant) or "hardware"
+    type: str = "twin"  # the virtual plant (the real robot runs behind the bridge node)
     via: str = "direct"  # twin only: "direct", "can" or "serial" (twin behind the bridge)
     #: true per-wheel parameters as multiples of the nominal ones (parameter mismatch)
     J_scale: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
