@@ -14,7 +14,8 @@
   a crash loses at most about a second (architecture.md section 9);
 * the trial's configuration as metadata (``mwomr.trial``: the TrialSpec as JSON, its digest,
   the trial epoch ...), the experiment YAML as an attachment, and at the end ``mwomr.outcome``
-  (fault reason, events, recorder statistics).
+  (fault reason, events, recorder statistics), written after the last data chunk, just before
+  the summary and footer: a file that has it holds every message of the trial.
 
 Samples go into a Zenoh FIFO (``FIFO_CAPACITY`` samples), filled in Zenoh's network threads
 without Python or the GIL, and one writer thread drains it every ``poll_s`` (2 ms), in batches:
@@ -227,6 +228,9 @@ class Recorder:
                     elif kind == "outcome":  # the subscriber is gone: write what it left
                         while self._drain(w, schemas, channels, self.BATCH):
                             pass
+                        # close the open chunk first: the outcome must follow the trial's
+                        # last data, so that a file cut after it still holds every message
+                        w.flush()
                         out = dict(item[1])
                         out["recorder_json"] = json.dumps(self.stats())
                         w.add_metadata("mwomr.outcome", out)
