@@ -7,6 +7,8 @@ the trial's :class:`TrialSpec` (or a mapping holding it under ``"trial"``, with 
 experiment's name under ``"experiment"``). The report is computed exactly as ``run`` does.
 
 Exit status: as ``run`` (0 / 1), and 2 when a file cannot be read or the reader is missing.
+A file without its proper end (killed recording, cut copy) is read up to its last complete
+chunk and its trial reported as faulted (exit 1), with a warning on stderr naming the file.
 """
 
 from __future__ import annotations
@@ -86,6 +88,9 @@ def main(args: argparse.Namespace) -> int:
             print(f"mwomr-hil report: {path}: cannot read the trial: "
                   f"{type(exc).__name__}: {exc}", file=sys.stderr)
             return 2
+        if isinstance(meta, Mapping) and meta.get("complete") is False:
+            # read up to its last complete chunk: reported, as a faulted trial (exit 1)
+            print(f"mwomr-hil report: warning: {path}: {result.faulted}", file=sys.stderr)
         trials.append(trial)
         results.append(result)
         if exp_name and exp_name not in names:

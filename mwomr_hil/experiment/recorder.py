@@ -38,6 +38,7 @@ regenerates the report.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import queue
@@ -296,9 +297,34 @@ class Recorder:
 
 
 # ------------------------------------------------------------------------------------ reader
-def _scan(path: Path) -> tuple[dict[str, list[tuple[int, bytes]]], dict[str, dict[str, str]],
-                               dict[str, bytes], bool]:
-    """Linear scan: (messages per topic [(log_time, data)], metadata, attachments, complete)."""
+@dataclasses.dataclass
+class _Scan:
+    """What a linear scan of a recording read."""
+
+    msgs: dict[str, list[tuple[int, bytes]]]  #: per topic, [(log_time, data)] in file order
+    meta: dict[str, dict[str, str]]  #: metadata records by name
+    att: dict[str, bytes]  #: attachments by name
+    #: the file has its proper end: the footer (and the closing magic) read without error
+    complete: bool
+    size: int  #: the file's size [bytes]
+    read_to: int  #: end of the last complete record read [bytes]
+    stop: str | None  #: why the scan stopped before the footer (the reader's error), if so
+    at_end: bool = True  #: the reader was at the end of the file when it stopped
+
+    def damage(self) -> str:
+        """Where and how the file ends short of its footer (for a message)."""
+        if self.read_to >= self.size:
+            return (f"it ends at byte {self.size}, after a complete record, without the MCAP "
+                    "footer")
+        rest = f"its last complete record ends at byte {self.read_to} of {self.size}"
+        if self.at_end:
+            return f"{rest}, the {self.size - self.read_to} bytes after it are a cut record"
+        return f"{rest}, the record after it cannot be read ({self.stop})"
+
+
+def _scan_file(path: Path) -> _Scan:
+    """Linear scan of ``path``, up to its end or its first unreadable record: a file cut
+    inside a chunk keeps every complete chunk before the cut."""
     from mcap.exceptions import McapError
     from mcap.records import Attachment, Channel, Footer, Message, Metadata
     from mcap.stream_reader import StreamReader
@@ -306,9 +332,15 @@ def _scan(path: Path) -> tuple[dict[str, list[tuple[int, bytes]]], dict[str, dic
     msgs: dict[str, list[tuple[int, bytes]]] = {}
     meta: dict[str, dict[str, str]] = {}
     att: dict[str, bytes] = {}
-    complete = False
+    footer = False
+    stop: str | None = None
+    read_to = 0
+    at_end = True
     with open(path, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
         try:
+            # (a chunk's messages come out after the whole chunk was read: fh.tell() after
+            # any record is the end of a complete record)
             for rec in StreamReader(fh).records:
                 if isinstance(rec, Message):
                     msgs.setdefault(topics[rec.channel_id], []).append((rec.log_time, rec.data))
@@ -319,16 +351,27 @@ def _scan(path: Path) -> tuple[dict[str, list[tuple[int, bytes]]], dict[str, dic
                 elif isinstance(rec, Attachment):
                     att[rec.name] = rec.data
                 elif isinstance(rec, Footer):
-                    complete = True
+                    footer = True
+                read_to = fh.tell()
+            read_to = fh.tell()  # the closing magic
         except (McapError, struct.error, EOFError, ValueError, KeyError, OSError) as exc:
             if not msgs and not meta:
                 raise RecorderError(f"{path}: not a readable MCAP file ({type(exc).__name__}: "
                                     f"{exc})") from exc
             # an unfinished file: everything up to the last complete record is kept
+            stop, at_end = f"{type(exc).__name__}: {exc}", fh.tell() >= size
         except Exception as exc:  # zstd errors on a cut chunk
             if not msgs and not meta:
                 raise RecorderError(f"{path}: not a readable MCAP file ({exc!r})") from exc
-    return msgs, meta, att, complete
+            stop, at_end = f"{type(exc).__name__}: {exc}", fh.tell() >= size
+    return _Scan(msgs, meta, att, footer and stop is None, size, read_to, stop, at_end)
+
+
+def _scan(path: Path) -> tuple[dict[str, list[tuple[int, bytes]]], dict[str, dict[str, str]],
+                               dict[str, bytes], bool]:
+    """Linear scan: (messages per topic [(log_time, data)], metadata, attachments, complete)."""
+    sc = _scan_file(path)
+    return sc.msgs, sc.meta, sc.att, sc.complete
 
 
 def _decode_all(msgs: dict[str, list[tuple[int, bytes]]], prefix: str, suffix: str) -> list[Any]:
@@ -385,18 +428,24 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
     meta : dict
         ``trial`` (:class:`~mwomr_hil.experiment.spec.TrialSpec`), ``experiment`` (name),
         ``raw`` (the experiment YAML as loaded), ``digest``, ``epoch_ns``, ``complete`` (False
-        for a file that was never finished), ``outcome``, ``recorder`` statistics, ``counts``
-        (messages per key suffix).
+        for a file without its proper end: never finished, or cut), ``outcome``, ``recorder``
+        statistics, ``counts`` (messages per key suffix).
     result : TrialResult
         Sample k is the controller step stamped ``epoch + k Ts``: the true pose at that stamp,
         the reference and command of that step, the voltage the actuator applied from that stamp
         on. Steps without all of those (an interrupted last step) are left out.
+
+    A file without its proper end (no footer: the recording was killed, or the file was cut
+    later) is read up to its last complete chunk, and the trial is ``faulted``, whatever its
+    outcome record says: the reason says where the file ends and how many of the trial's
+    steps were recovered.
     """
     from ..nodes.trials import trial_from_dict
     path = Path(path)
     if not path.is_file():
         raise RecorderError(f"{path}: no such file")
-    msgs, metadata, attachments, complete = _scan(path)
+    sc = _scan_file(path)
+    msgs, metadata, attachments, complete = sc.msgs, sc.meta, sc.att, sc.complete
     tmeta = metadata.get("mwomr.trial")
     if tmeta is None:
         raise RecorderError(f"{path}: no 'mwomr.trial' metadata: not a trial recorded by "
@@ -435,11 +484,24 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
                 events.append(f"t = {tk:.6g} s: {ev}")
             event_counts[ev] += 1
     faulted: str | None
-    if outcome is None:
+    if not complete:  # read up to the cut: what is there is kept, the trial is not a pass
+        got = (f"read up to its last complete chunk: {len(rows)} of the trial's "
+               f"{trial.n_steps} steps recovered")
+        if outcome is None:
+            faulted = ("recording incomplete: the file has no outcome record and no proper end "
+                       "(the recording was killed, or the file was cut): "
+                       f"{sc.damage()}; {got}")
+        else:
+            faulted = ("recording truncated: the file was cut after its outcome record (a "
+                       f"partial copy, a full disk?): {sc.damage()}; {got}")
+            if outcome.get("faulted"):
+                faulted += f"; the trial itself faulted: {outcome['faulted']}"
+    elif outcome is None:
         faulted = ("recording incomplete: the file has no outcome record (the manager stopped "
                    "before finishing it)")
     else:
         faulted = outcome.get("faulted") or None
+    if outcome is not None:
         events.extend(json.loads(outcome.get("events_json", "[]")))
     counts = {topic[len(prefix) + 1:]: len(v) for topic, v in msgs.items()}
     latency = [a.cmd_latency_ns for a in applied_l if a.cmd_latency_ns >= 0]
