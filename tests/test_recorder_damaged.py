@@ -8,16 +8,22 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
-from mcap.records import Channel, Chunk, Message, Metadata
+from mcap.reader import make_reader
+from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import CompressionType, Writer
 
-from mwomr_hil.experiment.recorder import read_trial
+from mwomr_hil.experiment.config import load_experiment
+from mwomr_hil.experiment.manager import ManagerNode, run_trial_distributed
+from mwomr_hil.experiment.recorder import RecorderError, decode_channel, read_trial
 from mwomr_hil.msgs import keys
 
-from nodes_support import robot_id
+from nodes_support import endpoint, isolated, robot_id, write_experiment
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "experiments" / "ci_smoke.yaml"
@@ -182,3 +188,139 @@ def test_a_trial_whose_only_complete_chunk_is_cut_reports_0_steps_and_why(
                                      "and no proper end")
     assert rep["faulted"].endswith(f"0 of the trial's {STEPS} steps recovered")
     assert f"warning: {cut}: recording incomplete" in p.stderr
+
+
+# ------------------------------------------------------ rewritten files (mcap Writer)
+def rewrite(src: Path, dst: Path, drop: str | None = None,
+            edit: Callable[[str, int, bytes], bytes] | None = None) -> Path:
+    """Copy a recording record by record with the mcap Writer, in its order (attachments,
+    metadata, messages with their schemas and channels, the outcome after the last message):
+    every message but those of the channel ending in ``drop``, each one's data through
+    ``edit(topic, index on its channel, data)``."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    new_sid: dict[int, int] = {}
+    new_cid: dict[int, int] = {}
+    index: dict[int, int] = {}
+    with open(src, "rb") as fi, open(dst, "wb") as fo:
+        w = Writer(fo, compression=CompressionType.ZSTD)
+        for rec in StreamReader(fi).records:
+            if isinstance(rec, Header):
+                w.start(profile=rec.profile, library=rec.library)
+            elif isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                channels[rec.id] = rec
+            elif isinstance(rec, Message):
+                ch = channels[rec.channel_id]
+                if drop is not None and ch.topic.endswith("/" + drop):
+                    continue
+                if rec.channel_id not in new_cid:
+                    sc = schemas[ch.schema_id]
+                    if sc.id not in new_sid:
+                        new_sid[sc.id] = w.register_schema(sc.name, sc.encoding, sc.data)
+                    new_cid[ch.id] = w.register_channel(ch.topic, ch.message_encoding,
+                                                        new_sid[sc.id], dict(ch.metadata))
+                i = index[ch.id] = index.get(ch.id, -1) + 1
+                data = edit(ch.topic, i, rec.data) if edit else rec.data
+                w.add_message(new_cid[ch.id], log_time=rec.log_time, data=data,
+                              publish_time=rec.publish_time, sequence=rec.sequence)
+            elif isinstance(rec, Attachment):
+                w.flush()
+                w.add_attachment(rec.log_time, rec.create_time, rec.name, rec.media_type,
+                                 rec.data)
+            elif isinstance(rec, Metadata):
+                w.flush()  # after the messages before it, as the recorder writes it
+                w.add_metadata(rec.name, dict(rec.metadata))
+        w.finish()
+    return dst
+
+
+@pytest.mark.parametrize("key", [keys.REF, keys.TRUTH, keys.DIAG, keys.CMD, keys.APPLIED])
+def test_a_finished_trial_missing_a_channel_is_an_error_naming_key_and_file(
+        recording: Path, tmp_path: Path, key: str) -> None:
+    robot = read_trial(recording)[0]["trial"].robot_id
+    bad = rewrite(recording, tmp_path / "bad.mcap", drop=key)
+    before = bad.read_bytes()
+    with pytest.raises(RecorderError) as err:
+        read_trial(bad)
+    assert str(err.value).startswith(f"no messages on mwomr/{robot}/{key} in {bad}: the "
+                                     "trial ran to the end")
+    p = cli("report", str(bad), "--out", str(tmp_path / "r"), "--no-figures")
+    assert p.returncode == 2, (p.returncode, p.stderr)
+    assert f"no messages on mwomr/{robot}/{key} in {bad}" in p.stderr
+    assert "Traceback" not in p.stderr
+    assert not (tmp_path / "r" / "report.json").exists()  # no report that looks like one
+    assert bad.read_bytes() == before  # the input is left as it was
+
+
+def test_the_copy_itself_reads_as_the_original(recording: Path, tmp_path: Path) -> None:
+    """The rewriter of the tests above changes only what it is told to: its full copy reads
+    exactly as the recording (else an error above could come from the copy)."""
+    meta, res = read_trial(rewrite(recording, tmp_path / "copy.mcap"))
+    meta0, res0 = read_trial(recording)
+    assert meta["complete"] and res.faulted is None and meta["counts"] == meta0["counts"]
+    assert (res.t == res0.t).all() and (res.truth == res0.truth).all()
+    assert (res.u == res0.u).all() and meta["dropped"] == {}
+
+
+def test_an_undecodable_message_is_dropped_counted_and_named(recording: Path,
+                                                             tmp_path: Path) -> None:
+    """cmd/wheels message 100 (step 100) gets a field its type does not have: the message
+    is dropped and counted, the other 799 steps are used, and the warning names the channel
+    and the message's log time."""
+    def garbage(topic: str, i: int, data: bytes) -> bytes:
+        if topic.endswith("/" + keys.CMD) and i == 100:
+            return data[:-1] + b',"garbage":1}'
+        return data
+    bad = rewrite(recording, tmp_path / "bad.mcap", edit=garbage)
+    with open(bad, "rb") as fh:
+        log_time = [m.log_time for _, c, m in make_reader(fh).iter_messages()
+                    if c.topic.endswith("/" + keys.CMD)]
+    meta, res = read_trial(bad)
+    _, full = read_trial(recording)
+    robot = meta["trial"].robot_id
+    assert res.samples == STEPS - 1 and res.faulted is None
+    np.testing.assert_array_equal(res.t, np.delete(full.t, 100))  # step 100 is left out
+    np.testing.assert_array_equal(res.u, np.delete(full.u, 100, axis=0))
+    dropped = {keys.CMD: {"topic": f"mwomr/{robot}/{keys.CMD}", "count": 1,
+                          "log_time_ns": log_time[100],
+                          "error": "Object contains unknown field `garbage`"}}
+    assert meta["dropped"] == res.meta["dropped_messages"] == dropped
+    # decode_channel, which returns every message of a key, refuses instead, as precisely
+    with pytest.raises(RecorderError) as err:
+        decode_channel(bad, keys.CMD)
+    assert str(err.value) == (f"{bad}: undecodable message on mwomr/{robot}/{keys.CMD} at log "
+                              f"time {log_time[100]} ns: Object contains unknown field "
+                              "`garbage`")
+    p = cli("report", str(bad), "--out", str(tmp_path / "r"), "--no-figures")
+    assert p.returncode == 0, p.stderr  # the gates hold on the 799 steps
+    text = (f"1 undecodable message dropped: mwomr/{robot}/{keys.CMD}: 1 (the first at log "
+            f"time {log_time[100]} ns: Object contains unknown field `garbage`)")
+    assert f"mwomr-hil report: warning: {bad}: {text}" in p.stderr
+    rep = json.loads((tmp_path / "r" / "report.json").read_text())["trials"][0]
+    assert rep["samples"] == STEPS - 1 and rep["dropped_messages"] == dropped
+    assert f"- csmc: `{bad}`; {text}" in (tmp_path / "r" / "report.md").read_text()
+
+
+def test_a_live_trial_that_faults_at_its_start_is_a_fault_not_a_file_error(
+        tmp_path: Path) -> None:
+    """No node answers 'prepare': the manager records the trial's metadata and its outcome
+    (faulted) and nothing that the steps publish; read back, that is the trial's fault with 0
+    samples, not a missing-channel error of the file."""
+    robot = robot_id()
+    cfg = write_experiment(tmp_path / "exp.yaml", robot=robot, startup_s=1.0)
+    exp = load_experiment(cfg)
+    path = tmp_path / "t.mcap"
+    with isolated(listen=endpoint()).open() as s, ManagerNode(s, robot) as mgr:
+        res = run_trial_distributed(mgr, exp, exp.trials[0], path)
+    assert res.samples == 0
+    assert res.faulted is not None and res.faulted.startswith(
+        "nodes not ready within timeouts.startup_s = 1 s")
+    meta, again = read_trial(path)
+    assert meta["complete"] and again.faulted == res.faulted and again.samples == 0
+    assert keys.CMD not in meta["counts"] and keys.TRUTH not in meta["counts"]
+    p = cli("report", str(path), "--out", str(tmp_path / "r"), "--no-figures")
+    assert p.returncode == 1, p.stderr
+    assert json.loads((tmp_path / "r" / "report.json").read_text())["trials"][0][
+        "faulted"] == res.faulted

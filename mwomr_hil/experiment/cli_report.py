@@ -9,6 +9,9 @@ experiment's name under ``"experiment"``). The report is computed exactly as ``r
 Exit status: as ``run`` (0 / 1), and 2 when a file cannot be read or the reader is missing.
 A file without its proper end (killed recording, cut copy) is read up to its last complete
 chunk and its trial reported as faulted (exit 1), with a warning on stderr naming the file.
+A complete file of a trial that ran to the end but lacks a key every step publishes is an
+error (exit 2, naming the key and the file); a message that does not decode is dropped and
+counted (a warning naming its channel and log time; ``dropped_messages`` in report.json).
 """
 
 from __future__ import annotations
@@ -91,6 +94,10 @@ def main(args: argparse.Namespace) -> int:
         if isinstance(meta, Mapping) and meta.get("complete") is False:
             # read up to its last complete chunk: reported, as a faulted trial (exit 1)
             print(f"mwomr-hil report: warning: {path}: {result.faulted}", file=sys.stderr)
+        if isinstance(meta, Mapping) and meta.get("dropped"):
+            from .report import dropped_text
+            print(f"mwomr-hil report: warning: {path}: {dropped_text(meta['dropped'])}",
+                  file=sys.stderr)
         trials.append(trial)
         results.append(result)
         if exp_name and exp_name not in names:

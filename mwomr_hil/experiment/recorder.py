@@ -31,9 +31,13 @@ type is dropped and counted (``decode_errors``), a key with no declared type is 
 ``unknown``; the file holds only valid messages.
 
 :func:`read_trial` reads a file with a linear scan (so an unfinished file, without footer or
-summary, reads up to its last complete chunk) and rebuilds the :class:`TrialResult` from the
-messages, exactly as the in-process runner builds it: ``mwomr-hil report RUN.mcap --out DIR``
-regenerates the report.
+summary, reads up to its last complete chunk, and its trial is faulted: never a pass) and
+rebuilds the :class:`TrialResult` from the messages, exactly as the in-process runner builds
+it: ``mwomr-hil report RUN.mcap --out DIR`` regenerates the report. A message in the file that
+does not decode for its key (a file written or edited elsewhere) is dropped and counted
+(``dropped_messages``: channel, count, the first one's log time and error); a finished file of
+a trial that ran to the end with no message on a key every step publishes is refused
+(:class:`RecorderError` naming the key and the file).
 """
 
 from __future__ import annotations
@@ -61,6 +65,9 @@ from ..msgs.types import VERSION, NodeStatus
 from .result import TrialResult
 
 _SEQ_MOD = 1 << 32
+#: the keys a trial's samples are rebuilt from (the estimate last: needed with feedback
+#: estimate only)
+_TRIAL_KEYS = (keys.CMD, keys.TRUTH, keys.REF, keys.DIAG, keys.APPLIED, keys.ESTIMATE)
 _U64 = 1 << 64  #: MCAP times are uint64 [ns]
 #: keep at most this many distinct controller event kinds (as the in-process runner does)
 _MAX_EVENT_KINDS = 50
@@ -374,11 +381,28 @@ def _scan(path: Path) -> tuple[dict[str, list[tuple[int, bytes]]], dict[str, dic
     return sc.msgs, sc.meta, sc.att, sc.complete
 
 
-def _decode_all(msgs: dict[str, list[tuple[int, bytes]]], prefix: str, suffix: str) -> list[Any]:
+def _decode_all(msgs: dict[str, list[tuple[int, bytes]]], prefix: str, suffix: str,
+                dropped: dict[str, dict[str, Any]] | None = None) -> list[Any]:
+    """The messages of ``prefix/suffix``, decoded strictly, in file order. One that does not
+    decode is dropped and counted in ``dropped[suffix]`` (``topic``, ``count``, and the first
+    one's ``log_time_ns`` and ``error``); without ``dropped`` it raises
+    :class:`RecorderError` naming the channel and the message's log time."""
     typ = topic_type(suffix)
     assert typ is not None
     dec = decoder(typ)
-    return [dec.decode(d) for _, d in msgs.get(f"{prefix}/{suffix}", [])]
+    topic = f"{prefix}/{suffix}"
+    out = []
+    for log_time, data in msgs.get(topic, []):
+        try:
+            out.append(dec.decode(data))
+        except DecodeError as exc:
+            if dropped is None:
+                raise RecorderError(f"undecodable message on {topic} at log time {log_time} "
+                                    f"ns: {exc}") from exc
+            d = dropped.setdefault(suffix, {"topic": topic, "count": 0,
+                                            "log_time_ns": log_time, "error": str(exc)})
+            d["count"] += 1
+    return out
 
 
 def _by_stamp(items: list[Any]) -> dict[int, Any]:
@@ -429,7 +453,8 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
         ``trial`` (:class:`~mwomr_hil.experiment.spec.TrialSpec`), ``experiment`` (name),
         ``raw`` (the experiment YAML as loaded), ``digest``, ``epoch_ns``, ``complete`` (False
         for a file without its proper end: never finished, or cut), ``outcome``, ``recorder``
-        statistics, ``counts`` (messages per key suffix).
+        statistics, ``counts`` (messages per key suffix), ``dropped`` (per key suffix, the
+        messages that did not decode: see below; also in ``result.meta["dropped_messages"]``).
     result : TrialResult
         Sample k is the controller step stamped ``epoch + k Ts``: the true pose at that stamp,
         the reference and command of that step, the voltage the actuator applied from that stamp
@@ -438,7 +463,15 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
     A file without its proper end (no footer: the recording was killed, or the file was cut
     later) is read up to its last complete chunk, and the trial is ``faulted``, whatever its
     outcome record says: the reason says where the file ends and how many of the trial's
-    steps were recovered.
+    steps were recovered. A message that does not decode for its key's type is dropped and
+    counted (channel, count, the first one's log time and error), and the rest is used.
+
+    Raises
+    ------
+    RecorderError
+        The file cannot be read, is not a trial recorded by mwomr-hil, or is complete with an
+        outcome saying the trial ran to the end but has no (decodable) message on a key every
+        step publishes: the message names the key(s) and the file.
     """
     from ..nodes.trials import trial_from_dict
     path = Path(path)
@@ -457,13 +490,31 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
     extra = json.loads(tmeta.get("meta_json", "{}"))
     outcome = metadata.get("mwomr.outcome")
 
-    cmds = _by_stamp(_decode_all(msgs, prefix, keys.CMD))
-    truth = _by_stamp(_decode_all(msgs, prefix, keys.TRUTH))
-    refs = _by_stamp(_decode_all(msgs, prefix, keys.REF))
-    diags = _by_stamp(_decode_all(msgs, prefix, keys.DIAG))
-    applied_l = _decode_all(msgs, prefix, keys.APPLIED)
+    # a message that does not decode (a file written or edited elsewhere: the recorder keeps
+    # only valid ones) is dropped and counted; the rest of the file is used
+    dropped: dict[str, dict[str, Any]] = {}
+    decoded = {sfx: _decode_all(msgs, prefix, sfx, dropped) for sfx in _TRIAL_KEYS}
+    required = _TRIAL_KEYS[:-1] if trial.feedback == "truth" else _TRIAL_KEYS
+    missing = [sfx for sfx in required if not decoded[sfx]]
+    if missing and complete and outcome is not None and not outcome.get("faulted"):
+        # the trial ran to the end (a trial that faulted, e.g. at its start, may well lack
+        # them, and a cut file is reported as cut): the file lost what every step publishes
+        what = ", ".join(f"{prefix}/{sfx}" + (f" ({dropped[sfx]['count']} undecodable, "
+                                               "dropped)" if sfx in dropped else "")
+                         for sfx in missing)
+        raise RecorderError(
+            f"no messages on {what} in {path}: the trial ran to the end (its outcome record "
+            f"says so), so every step published {', '.join(required)}, but this file has "
+            f"none on {'that key' if len(missing) == 1 else 'those keys'} (never received by "
+            "the recorder, or removed from the file after the recording?): the trial's "
+            "samples cannot be rebuilt from it")
+    cmds = _by_stamp(decoded[keys.CMD])
+    truth = _by_stamp(decoded[keys.TRUTH])
+    refs = _by_stamp(decoded[keys.REF])
+    diags = _by_stamp(decoded[keys.DIAG])
+    applied_l = decoded[keys.APPLIED]
     applied = _by_stamp(applied_l)
-    ests = _by_stamp(_decode_all(msgs, prefix, keys.ESTIMATE))
+    ests = _by_stamp(decoded[keys.ESTIMATE])
     rows = [s for s in sorted(cmds) if s in truth and s in refs and s in diags and s in applied
             and (diags[s].feedback == "truth" or s in ests)]
 
@@ -516,6 +567,8 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
     })
     if outcome is not None and "recorder_json" in outcome:
         meta_out["recorder"] = json.loads(outcome["recorder_json"])
+    if dropped:
+        meta_out["dropped_messages"] = dropped
     handlers = _handler_times(msgs, prefix)
     if handlers:
         meta_out["handlers"] = handlers
@@ -545,7 +598,7 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
     meta = {"trial": trial, "experiment": emeta.get("name") or tmeta.get("experiment"),
             "raw": raw, "digest": tmeta.get("digest"), "epoch_ns": epoch, "complete": complete,
             "outcome": outcome, "recorder": meta_out.get("recorder"), "counts": counts,
-            "attachments": sorted(attachments)}
+            "dropped": dropped, "attachments": sorted(attachments)}
     return meta, result
 
 
@@ -555,4 +608,7 @@ def decode_channel(path: str | os.PathLike[str], suffix: str) -> list[msgspec.St
     topics = [t for t in msgs if t.endswith("/" + suffix)]
     if len(topics) > 1:
         raise RecorderError(f"{path}: several robots recorded {suffix!r}: {topics}")
-    return _decode_all(msgs, topics[0][: -len(suffix) - 1], suffix) if topics else []
+    try:
+        return _decode_all(msgs, topics[0][: -len(suffix) - 1], suffix) if topics else []
+    except RecorderError as exc:
+        raise RecorderError(f"{path}: {exc}") from exc

@@ -17,6 +17,8 @@
       #   "node_handlers": {node: {key: {"messages", "us_per_step", "us_per_message"}}}
       #     (distributed runs: the wall time in each node's handlers of each input key,
       #     from its status counters; {} in process)
+      #   "dropped_messages": {key: {"topic", "count", "log_time_ns", "error"}}  (read from
+      #     an MCAP: messages that did not decode, dropped; the first one's log time and error)
      }], ...}
 
 ``passed`` is null when the experiment has no gates. Non-finite numbers become null (JSON has
@@ -369,6 +371,8 @@ def build_report(exp: ExperimentSpec, trials: Sequence[TrialSpec],
             "node_handlers": _node_handlers(result),  # where a step's time goes, per node
             "faults": [dict(f) for f in trial.plant.faults],  # plant.faults, as configured
             "fault_counters": dict(result.meta.get("fault_counters") or {}),  # what they did
+            # read from a file: per key, the messages that did not decode (dropped, counted)
+            "dropped_messages": dict(result.meta.get("dropped_messages") or {}),
             "repeat_group": trial.repeat_group,  # seeds: the controller this repeat is of
             "seed": trial.plant.seed,
         }
@@ -395,6 +399,16 @@ def build_report(exp: ExperimentSpec, trials: Sequence[TrialSpec],
     (out / "report.md").write_text(render_markdown(exp, trials, results, report),
                                    encoding="utf-8")
     return report
+
+
+def dropped_text(dropped: Mapping[str, Mapping[str, Any]]) -> str:
+    """'N undecodable message(s) dropped: <channel>: n (the first at log time T ns: why);
+    ...' for a warning or a report (``dropped``: per key, as
+    :func:`~mwomr_hil.experiment.recorder.read_trial` gives it)."""
+    n = sum(d["count"] for d in dropped.values())
+    return f"{n} undecodable message{'s' if n != 1 else ''} dropped: " + "; ".join(
+        f"{d['topic']}: {d['count']} (the first at log time {d['log_time_ns']} ns: "
+        f"{d['error']})" for _, d in sorted(dropped.items()))
 
 
 def _figure_names() -> list[str]:
@@ -746,11 +760,17 @@ def render_markdown(exp: ExperimentSpec, trials: Sequence[TrialSpec],
     events = [(t["label"], e) for t in report["trials"] for e in t.get("events", [])]
     if events:
         lines += ["## Events", ""] + [f"- {label}: {e}" for label, e in events[:100]] + [""]
-    mcaps = [(t["label"], t["mcap"]) for t in report["trials"] if t.get("mcap")]
-    if mcaps:
-        lines += ["## Recordings", ""] + [f"- {label}: `{p}`" for label, p in mcaps] + [""]
+    recs = [t for t in report["trials"] if t.get("mcap") or t.get("dropped_messages")]
+    if recs:
+        lines += ["## Recordings", ""]
+        for t in recs:
+            line = f"- {t['label']}: `{t['mcap'] or '?'}`"
+            if t.get("dropped_messages"):
+                line += f"; {dropped_text(t['dropped_messages'])}"
+            lines.append(line)
+        lines.append("")
     return "\n".join(lines).rstrip() + "\n"
 
 
-__all__ = ["AXES", "METRIC_DEFINITION", "PAPER_TABLES", "build_report", "exit_status",
-           "fmt_axis", "jsonable", "render_markdown"]
+__all__ = ["AXES", "METRIC_DEFINITION", "PAPER_TABLES", "build_report", "dropped_text",
+           "exit_status", "fmt_axis", "jsonable", "render_markdown"]
