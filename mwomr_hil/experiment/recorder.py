@@ -14,7 +14,8 @@
   a crash loses at most about a second (architecture.md section 9);
 * the trial's configuration as metadata (``mwomr.trial``: the TrialSpec as JSON, its digest,
   the trial epoch ...), the experiment YAML as an attachment, and at the end ``mwomr.outcome``
-  (fault reason, events, recorder statistics).
+  (fault reason, events, recorder statistics), written after the last data chunk, just before
+  the summary and footer: a file that has it holds every message of the trial.
 
 Samples go into a Zenoh FIFO (``FIFO_CAPACITY`` samples), filled in Zenoh's network threads
 without Python or the GIL, and one writer thread drains it every ``poll_s`` (2 ms), in batches:
@@ -30,13 +31,18 @@ type is dropped and counted (``decode_errors``), a key with no declared type is 
 ``unknown``; the file holds only valid messages.
 
 :func:`read_trial` reads a file with a linear scan (so an unfinished file, without footer or
-summary, reads up to its last complete chunk) and rebuilds the :class:`TrialResult` from the
-messages, exactly as the in-process runner builds it: ``mwomr-hil report RUN.mcap --out DIR``
-regenerates the report.
+summary, reads up to its last complete chunk, and its trial is faulted: never a pass) and
+rebuilds the :class:`TrialResult` from the messages, exactly as the in-process runner builds
+it: ``mwomr-hil report RUN.mcap --out DIR`` regenerates the report. A message in the file that
+does not decode for its key (a file written or edited elsewhere) is dropped and counted
+(``dropped_messages``: channel, count, the first one's log time and error); a finished file of
+a trial that ran to the end with no message on a key every step publishes is refused
+(:class:`RecorderError` naming the key and the file).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import queue
@@ -59,6 +65,9 @@ from ..msgs.types import VERSION, NodeStatus
 from .result import TrialResult
 
 _SEQ_MOD = 1 << 32
+#: the keys a trial's samples are rebuilt from (the estimate last: needed with feedback
+#: estimate only)
+_TRIAL_KEYS = (keys.CMD, keys.TRUTH, keys.REF, keys.DIAG, keys.APPLIED, keys.ESTIMATE)
 _U64 = 1 << 64  #: MCAP times are uint64 [ns]
 #: keep at most this many distinct controller event kinds (as the in-process runner does)
 _MAX_EVENT_KINDS = 50
@@ -227,6 +236,9 @@ class Recorder:
                     elif kind == "outcome":  # the subscriber is gone: write what it left
                         while self._drain(w, schemas, channels, self.BATCH):
                             pass
+                        # close the open chunk first: the outcome must follow the trial's
+                        # last data, so that a file cut after it still holds every message
+                        w.flush()
                         out = dict(item[1])
                         out["recorder_json"] = json.dumps(self.stats())
                         w.add_metadata("mwomr.outcome", out)
@@ -292,9 +304,34 @@ class Recorder:
 
 
 # ------------------------------------------------------------------------------------ reader
-def _scan(path: Path) -> tuple[dict[str, list[tuple[int, bytes]]], dict[str, dict[str, str]],
-                               dict[str, bytes], bool]:
-    """Linear scan: (messages per topic [(log_time, data)], metadata, attachments, complete)."""
+@dataclasses.dataclass
+class _Scan:
+    """What a linear scan of a recording read."""
+
+    msgs: dict[str, list[tuple[int, bytes]]]  #: per topic, [(log_time, data)] in file order
+    meta: dict[str, dict[str, str]]  #: metadata records by name
+    att: dict[str, bytes]  #: attachments by name
+    #: the file has its proper end: the footer (and the closing magic) read without error
+    complete: bool
+    size: int  #: the file's size [bytes]
+    read_to: int  #: end of the last complete record read [bytes]
+    stop: str | None  #: why the scan stopped before the footer (the reader's error), if so
+    at_end: bool = True  #: the reader was at the end of the file when it stopped
+
+    def damage(self) -> str:
+        """Where and how the file ends short of its footer (for a message)."""
+        if self.read_to >= self.size:
+            return (f"it ends at byte {self.size}, after a complete record, without the MCAP "
+                    "footer")
+        rest = f"its last complete record ends at byte {self.read_to} of {self.size}"
+        if self.at_end:
+            return f"{rest}, the {self.size - self.read_to} bytes after it are a cut record"
+        return f"{rest}, the record after it cannot be read ({self.stop})"
+
+
+def _scan_file(path: Path) -> _Scan:
+    """Linear scan of ``path``, up to its end or its first unreadable record: a file cut
+    inside a chunk keeps every complete chunk before the cut."""
     from mcap.exceptions import McapError
     from mcap.records import Attachment, Channel, Footer, Message, Metadata
     from mcap.stream_reader import StreamReader
@@ -302,9 +339,15 @@ def _scan(path: Path) -> tuple[dict[str, list[tuple[int, bytes]]], dict[str, dic
     msgs: dict[str, list[tuple[int, bytes]]] = {}
     meta: dict[str, dict[str, str]] = {}
     att: dict[str, bytes] = {}
-    complete = False
+    footer = False
+    stop: str | None = None
+    read_to = 0
+    at_end = True
     with open(path, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
         try:
+            # (a chunk's messages come out after the whole chunk was read: fh.tell() after
+            # any record is the end of a complete record)
             for rec in StreamReader(fh).records:
                 if isinstance(rec, Message):
                     msgs.setdefault(topics[rec.channel_id], []).append((rec.log_time, rec.data))
@@ -315,23 +358,51 @@ def _scan(path: Path) -> tuple[dict[str, list[tuple[int, bytes]]], dict[str, dic
                 elif isinstance(rec, Attachment):
                     att[rec.name] = rec.data
                 elif isinstance(rec, Footer):
-                    complete = True
+                    footer = True
+                read_to = fh.tell()
+            read_to = fh.tell()  # the closing magic
         except (McapError, struct.error, EOFError, ValueError, KeyError, OSError) as exc:
             if not msgs and not meta:
                 raise RecorderError(f"{path}: not a readable MCAP file ({type(exc).__name__}: "
                                     f"{exc})") from exc
             # an unfinished file: everything up to the last complete record is kept
+            stop, at_end = f"{type(exc).__name__}: {exc}", fh.tell() >= size
         except Exception as exc:  # zstd errors on a cut chunk
             if not msgs and not meta:
                 raise RecorderError(f"{path}: not a readable MCAP file ({exc!r})") from exc
-    return msgs, meta, att, complete
+            stop, at_end = f"{type(exc).__name__}: {exc}", fh.tell() >= size
+    return _Scan(msgs, meta, att, footer and stop is None, size, read_to, stop, at_end)
 
 
-def _decode_all(msgs: dict[str, list[tuple[int, bytes]]], prefix: str, suffix: str) -> list[Any]:
+def _scan(path: Path) -> tuple[dict[str, list[tuple[int, bytes]]], dict[str, dict[str, str]],
+                               dict[str, bytes], bool]:
+    """Linear scan: (messages per topic [(log_time, data)], metadata, attachments, complete)."""
+    sc = _scan_file(path)
+    return sc.msgs, sc.meta, sc.att, sc.complete
+
+
+def _decode_all(msgs: dict[str, list[tuple[int, bytes]]], prefix: str, suffix: str,
+                dropped: dict[str, dict[str, Any]] | None = None) -> list[Any]:
+    """The messages of ``prefix/suffix``, decoded strictly, in file order. One that does not
+    decode is dropped and counted in ``dropped[suffix]`` (``topic``, ``count``, and the first
+    one's ``log_time_ns`` and ``error``); without ``dropped`` it raises
+    :class:`RecorderError` naming the channel and the message's log time."""
     typ = topic_type(suffix)
     assert typ is not None
     dec = decoder(typ)
-    return [dec.decode(d) for _, d in msgs.get(f"{prefix}/{suffix}", [])]
+    topic = f"{prefix}/{suffix}"
+    out = []
+    for log_time, data in msgs.get(topic, []):
+        try:
+            out.append(dec.decode(data))
+        except DecodeError as exc:
+            if dropped is None:
+                raise RecorderError(f"undecodable message on {topic} at log time {log_time} "
+                                    f"ns: {exc}") from exc
+            d = dropped.setdefault(suffix, {"topic": topic, "count": 0,
+                                            "log_time_ns": log_time, "error": str(exc)})
+            d["count"] += 1
+    return out
 
 
 def _by_stamp(items: list[Any]) -> dict[int, Any]:
@@ -381,18 +452,33 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
     meta : dict
         ``trial`` (:class:`~mwomr_hil.experiment.spec.TrialSpec`), ``experiment`` (name),
         ``raw`` (the experiment YAML as loaded), ``digest``, ``epoch_ns``, ``complete`` (False
-        for a file that was never finished), ``outcome``, ``recorder`` statistics, ``counts``
-        (messages per key suffix).
+        for a file without its proper end: never finished, or cut), ``outcome``, ``recorder``
+        statistics, ``counts`` (messages per key suffix), ``dropped`` (per key suffix, the
+        messages that did not decode: see below; also in ``result.meta["dropped_messages"]``).
     result : TrialResult
         Sample k is the controller step stamped ``epoch + k Ts``: the true pose at that stamp,
         the reference and command of that step, the voltage the actuator applied from that stamp
         on. Steps without all of those (an interrupted last step) are left out.
+
+    A file without its proper end (no footer: the recording was killed, or the file was cut
+    later) is read up to its last complete chunk, and the trial is ``faulted``, whatever its
+    outcome record says: the reason says where the file ends and how many of the trial's
+    steps were recovered. A message that does not decode for its key's type is dropped and
+    counted (channel, count, the first one's log time and error), and the rest is used.
+
+    Raises
+    ------
+    RecorderError
+        The file cannot be read, is not a trial recorded by mwomr-hil, or is complete with an
+        outcome saying the trial ran to the end but has no (decodable) message on a key every
+        step publishes: the message names the key(s) and the file.
     """
     from ..nodes.trials import trial_from_dict
     path = Path(path)
     if not path.is_file():
         raise RecorderError(f"{path}: no such file")
-    msgs, metadata, attachments, complete = _scan(path)
+    sc = _scan_file(path)
+    msgs, metadata, attachments, complete = sc.msgs, sc.meta, sc.att, sc.complete
     tmeta = metadata.get("mwomr.trial")
     if tmeta is None:
         raise RecorderError(f"{path}: no 'mwomr.trial' metadata: not a trial recorded by "
@@ -404,13 +490,31 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
     extra = json.loads(tmeta.get("meta_json", "{}"))
     outcome = metadata.get("mwomr.outcome")
 
-    cmds = _by_stamp(_decode_all(msgs, prefix, keys.CMD))
-    truth = _by_stamp(_decode_all(msgs, prefix, keys.TRUTH))
-    refs = _by_stamp(_decode_all(msgs, prefix, keys.REF))
-    diags = _by_stamp(_decode_all(msgs, prefix, keys.DIAG))
-    applied_l = _decode_all(msgs, prefix, keys.APPLIED)
+    # a message that does not decode (a file written or edited elsewhere: the recorder keeps
+    # only valid ones) is dropped and counted; the rest of the file is used
+    dropped: dict[str, dict[str, Any]] = {}
+    decoded = {sfx: _decode_all(msgs, prefix, sfx, dropped) for sfx in _TRIAL_KEYS}
+    required = _TRIAL_KEYS[:-1] if trial.feedback == "truth" else _TRIAL_KEYS
+    missing = [sfx for sfx in required if not decoded[sfx]]
+    if missing and complete and outcome is not None and not outcome.get("faulted"):
+        # the trial ran to the end (a trial that faulted, e.g. at its start, may well lack
+        # them, and a cut file is reported as cut): the file lost what every step publishes
+        what = ", ".join(f"{prefix}/{sfx}" + (f" ({dropped[sfx]['count']} undecodable, "
+                                               "dropped)" if sfx in dropped else "")
+                         for sfx in missing)
+        raise RecorderError(
+            f"no messages on {what} in {path}: the trial ran to the end (its outcome record "
+            f"says so), so every step published {', '.join(required)}, but this file has "
+            f"none on {'that key' if len(missing) == 1 else 'those keys'} (never received by "
+            "the recorder, or removed from the file after the recording?): the trial's "
+            "samples cannot be rebuilt from it")
+    cmds = _by_stamp(decoded[keys.CMD])
+    truth = _by_stamp(decoded[keys.TRUTH])
+    refs = _by_stamp(decoded[keys.REF])
+    diags = _by_stamp(decoded[keys.DIAG])
+    applied_l = decoded[keys.APPLIED]
     applied = _by_stamp(applied_l)
-    ests = _by_stamp(_decode_all(msgs, prefix, keys.ESTIMATE))
+    ests = _by_stamp(decoded[keys.ESTIMATE])
     rows = [s for s in sorted(cmds) if s in truth and s in refs and s in diags and s in applied
             and (diags[s].feedback == "truth" or s in ests)]
 
@@ -431,11 +535,24 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
                 events.append(f"t = {tk:.6g} s: {ev}")
             event_counts[ev] += 1
     faulted: str | None
-    if outcome is None:
+    if not complete:  # read up to the cut: what is there is kept, the trial is not a pass
+        got = (f"read up to its last complete chunk: {len(rows)} of the trial's "
+               f"{trial.n_steps} steps recovered")
+        if outcome is None:
+            faulted = ("recording incomplete: the file has no outcome record and no proper end "
+                       "(the recording was killed, or the file was cut): "
+                       f"{sc.damage()}; {got}")
+        else:
+            faulted = ("recording truncated: the file was cut after its outcome record (a "
+                       f"partial copy, a full disk?): {sc.damage()}; {got}")
+            if outcome.get("faulted"):
+                faulted += f"; the trial itself faulted: {outcome['faulted']}"
+    elif outcome is None:
         faulted = ("recording incomplete: the file has no outcome record (the manager stopped "
                    "before finishing it)")
     else:
         faulted = outcome.get("faulted") or None
+    if outcome is not None:
         events.extend(json.loads(outcome.get("events_json", "[]")))
     counts = {topic[len(prefix) + 1:]: len(v) for topic, v in msgs.items()}
     latency = [a.cmd_latency_ns for a in applied_l if a.cmd_latency_ns >= 0]
@@ -450,6 +567,8 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
     })
     if outcome is not None and "recorder_json" in outcome:
         meta_out["recorder"] = json.loads(outcome["recorder_json"])
+    if dropped:
+        meta_out["dropped_messages"] = dropped
     handlers = _handler_times(msgs, prefix)
     if handlers:
         meta_out["handlers"] = handlers
@@ -479,7 +598,7 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
     meta = {"trial": trial, "experiment": emeta.get("name") or tmeta.get("experiment"),
             "raw": raw, "digest": tmeta.get("digest"), "epoch_ns": epoch, "complete": complete,
             "outcome": outcome, "recorder": meta_out.get("recorder"), "counts": counts,
-            "attachments": sorted(attachments)}
+            "dropped": dropped, "attachments": sorted(attachments)}
     return meta, result
 
 
@@ -489,4 +608,7 @@ def decode_channel(path: str | os.PathLike[str], suffix: str) -> list[msgspec.St
     topics = [t for t in msgs if t.endswith("/" + suffix)]
     if len(topics) > 1:
         raise RecorderError(f"{path}: several robots recorded {suffix!r}: {topics}")
-    return _decode_all(msgs, topics[0][: -len(suffix) - 1], suffix) if topics else []
+    try:
+        return _decode_all(msgs, topics[0][: -len(suffix) - 1], suffix) if topics else []
+    except RecorderError as exc:
+        raise RecorderError(f"{path}: {exc}") from exc
