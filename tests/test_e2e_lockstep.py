@@ -141,6 +141,16 @@ def test_lemniscate_lockstep_over_zenoh_equals_inprocess(tmp_path: Path) -> None
     a = json.loads(run_json.read_text())
     b = json.loads((tmp_path / "rep" / "report.json").read_text())
     assert [t["metrics"] for t in a["trials"]] == [t["metrics"] for t in b["trials"]]
+    # the experiment's warnings (the paper's p/q < a/b, spec 6.1) and its nodes setting come
+    # back too (they were [] and "managed" whatever the run had: a reviewer's report)
+    assert b["warnings"] == a["warnings"] == list(exp.warnings) and exp.warnings
+    assert f"nodes {exp.nodes}\n" in (tmp_path / "rep" / "report.md").read_text()
+    # a file given twice, or a directory, is refused with the reason (exit 2)
+    for bad, why in (([paths[0], paths[0]], "given twice"), ([tmp_path / "run"], "is a "
+                                                                                "directory")):
+        p = subprocess.run([*cmd, "report", *map(str, bad), "--out", str(tmp_path / "x")],
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2 and why in p.stderr, p.stderr
 
 
 def test_feedback_truth_and_estimate_both_exact(tmp_path: Path,

@@ -129,7 +129,10 @@ def test_external_nodes_report_clock_offset_and_latency(tmp_path: Path, procs: P
     assert "## Hosts" in md and "| csmc | controller |" in md
     exp = load_experiment(cfg)
     from mwomr_hil.experiment.recorder import read_trial
-    _, res = read_trial(entry["mcap"])
+    meta, res = read_trial(entry["mcap"])
+    # `mwomr-hil report` rebuilt the experiment as "nodes managed" from any file (a
+    # reviewer's report); the file now says how the run's nodes were started
+    assert exp.nodes == "external" and meta["nodes"] == "external"
     ref = run_trial_inprocess(exp.trials[0])
     for name in SERIES:
         np.testing.assert_array_equal(getattr(res, name), getattr(ref, name), err_msg=name)

@@ -80,9 +80,21 @@ def main(args: argparse.Namespace) -> int:
     results = []
     names: list[str] = []
     raw: dict[str, Any] = {}
+    nodes = ""
+    warnings: list[str] = []
+    seen: dict[Path, str] = {}
     for path in args.mcaps:
+        if Path(path).is_dir():
+            print(f"mwomr-hil report: {path}: is a directory; give the MCAP files in it "
+                  f"(e.g. {Path(path) / '*.mcap'})", file=sys.stderr)
+            return 2
         if not Path(path).is_file():
             print(f"mwomr-hil report: {path}: no such file", file=sys.stderr)
+            return 2
+        same = seen.setdefault(Path(path).resolve(), path)
+        if same is not path:
+            print(f"mwomr-hil report: {path}: given twice (also as {same}); each trial once",
+                  file=sys.stderr)
             return 2
         try:
             meta, result = read_trial(path)
@@ -103,6 +115,15 @@ def main(args: argparse.Namespace) -> int:
         if exp_name and exp_name not in names:
             names.append(exp_name)
         raw = raw or raw_i
+        if isinstance(meta, Mapping):
+            nodes = nodes or str(meta.get("nodes") or "")
+            warnings += [w for w in meta.get("experiment_warnings") or [] if w not in warnings]
+    if len(names) > 1:
+        mixed = (f"this report combines trials of {len(names)} experiments "
+                 f"({', '.join(names)}): its description and configuration are those of "
+                 f"{names[0]}'s file")
+        print(f"mwomr-hil report: warning: {mixed}", file=sys.stderr)
+        warnings.append(mixed)
     name = args.name or "+".join(names) or "report"
     mcaps = list(args.mcaps)
     order = _experiment_order(raw, trials)
@@ -110,7 +131,8 @@ def main(args: argparse.Namespace) -> int:
         trials, results, mcaps = ([x[i] for i in order] for x in (trials, results, mcaps))
     desc = raw.get("description") if isinstance(raw.get("description"), str) else ""
     exp = ExperimentSpec(name=name, trials=tuple(trials), source=", ".join(args.mcaps),
-                         raw=raw, description=desc)
+                         raw=raw, description=desc, nodes=nodes or "managed",
+                         warnings=tuple(warnings))
     from .report import build_report, exit_status
     out = Path(args.out)
     report = build_report(exp, trials, results, out, mcaps, figures=not args.no_figures)

@@ -374,7 +374,9 @@ def run_trial_distributed(mgr: ManagerNode, exp: ExperimentSpec, trial: TrialSpe
             with open(exp.source, "rb") as fh:
                 rec.add_attachment(os.path.basename(exp.source), "application/yaml", fh.read())
         rec.add_metadata("mwomr.experiment", {"name": exp.name, "source": exp.source,
-                                              "raw_json": json.dumps(exp.raw, default=repr)})
+                                              "raw_json": json.dumps(exp.raw, default=repr),
+                                              "nodes": exp.nodes,
+                                              "warnings_json": json.dumps(list(exp.warnings))})
         epoch = now_ns() if trial.mode != "realtime" else 0
         # a node still 'done' or 'faulted' with this trial's name (a run whose manager died
         # before its 'stop' arrived) would take the 'prepare' below for a repeat: reset it

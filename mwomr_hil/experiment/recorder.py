@@ -595,8 +595,12 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
     emeta = metadata.get("mwomr.experiment", {})
     if "raw_json" in emeta:
         raw = json.loads(emeta["raw_json"])
+    nodes = emeta.get("nodes") or (raw.get("nodes") if raw.get("nodes") in ("managed",
+                                                                            "external")
+                                    else "managed")  # files before the key: from the YAML
     meta = {"trial": trial, "experiment": emeta.get("name") or tmeta.get("experiment"),
-            "raw": raw, "digest": tmeta.get("digest"), "epoch_ns": epoch, "complete": complete,
+            "raw": raw, "nodes": nodes,
+            "experiment_warnings": json.loads(emeta.get("warnings_json") or "[]"), "digest": tmeta.get("digest"), "epoch_ns": epoch, "complete": complete,
             "outcome": outcome, "recorder": meta_out.get("recorder"), "counts": counts,
             "dropped": dropped, "attachments": sorted(attachments)}
     return meta, result
