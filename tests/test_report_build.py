@@ -174,6 +174,13 @@ def test_faulted_trial_fails_the_run(tmp_path: Path) -> None:
     assert rep["trials"][1]["passed"] is None  # no gates, but ...
     assert exit_status(res, rep) == 1  # ... a fault is a failure
     assert "## Faults" in md and "controller raised" in md
+    # its row in the tracking table says so (its errors are over the samples before the
+    # fault, or what a cut file held); the healthy trial's row does not
+    label = rep["trials"][1]["label"]
+    rows = [ln for ln in md.splitlines() if ln.startswith("| ") and "|" in ln[2:]]
+    assert any(ln.startswith(f"| {label} (FAULTED: see Faults) |") for ln in rows), rows
+    assert not any("FAULTED" in ln for ln in rows if ln.startswith(
+        f"| {rep['trials'][0]['label']} "))
 
 
 def test_empty_result_gives_null_metrics(tmp_path: Path) -> None:

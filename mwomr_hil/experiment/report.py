@@ -445,7 +445,9 @@ def _metric_rows(report: Mapping[str, Any], paper: Mapping[str, Any] | None) -> 
     shown: set[str] = set()
     for t in report["trials"]:
         m = t["metrics"]
-        row = [f"{t['label']}"]
+        # a faulted trial's errors are over the samples before the fault (or what a cut
+        # file held): marked in the row, so that they are not read as a full trial's
+        row = [f"{t['label']}" + (" (FAULTED: see Faults)" if t.get("faulted") else "")]
         for a in AXES:
             row += [fmt_axis((m.get(a) or {}).get("rmse"), a),
                     fmt_axis((m.get(a) or {}).get("maxe"), a)]
