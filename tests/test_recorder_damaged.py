@@ -280,7 +280,11 @@ def test_an_undecodable_message_is_dropped_counted_and_named(recording: Path,
     meta, res = read_trial(bad)
     _, full = read_trial(recording)
     robot = meta["trial"].robot_id
-    assert res.samples == STEPS - 1 and res.faulted is None
+    assert res.samples == STEPS - 1
+    # ... and the trial is not taken for a whole one: a clean lockstep trial has every step
+    assert res.faulted == (f"recording incomplete: {STEPS - 1} of the trial's {STEPS} steps "
+                           "are in the file (the trial ran to the end, so messages were lost "
+                           "or removed: see the recorder's seq_gaps and dropped messages)")
     np.testing.assert_array_equal(res.t, np.delete(full.t, 100))  # step 100 is left out
     np.testing.assert_array_equal(res.u, np.delete(full.u, 100, axis=0))
     dropped = {keys.CMD: {"topic": f"mwomr/{robot}/{keys.CMD}", "count": 1,
@@ -294,7 +298,7 @@ def test_an_undecodable_message_is_dropped_counted_and_named(recording: Path,
                               f"time {log_time[100]} ns: Object contains unknown field "
                               "`garbage`")
     p = cli("report", str(bad), "--out", str(tmp_path / "r"), "--no-figures")
-    assert p.returncode == 0, p.stderr  # the gates hold on the 799 steps
+    assert p.returncode == 1, p.stderr  # reported, as a faulted trial
     text = (f"1 undecodable message dropped: mwomr/{robot}/{keys.CMD}: 1 (the first at log "
             f"time {log_time[100]} ns: Object contains unknown field `garbage`)")
     assert f"mwomr-hil report: warning: {bad}: {text}" in p.stderr

@@ -552,6 +552,12 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
                    "before finishing it)")
     else:
         faulted = outcome.get("faulted") or None
+        if faulted is None and trial.mode == "lockstep" and len(rows) < trial.n_steps:
+            # a clean lockstep trial has every step in its file (real time may skip inputs);
+            # fewer is a file that lost messages: its errors would be over part of the trial
+            faulted = (f"recording incomplete: {len(rows)} of the trial's {trial.n_steps} "
+                       f"steps are in the file (the trial ran to the end, so messages were "
+                       f"lost or removed: see the recorder's seq_gaps and dropped messages)")
     if outcome is not None:
         events.extend(json.loads(outcome.get("events_json", "[]")))
     counts = {topic[len(prefix) + 1:]: len(v) for topic, v in msgs.items()}
