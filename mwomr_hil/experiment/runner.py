@@ -3,7 +3,7 @@
 One trial (:func:`run_trial_inprocess`), per control step k (sample k of ``TrialResult``)::
 
     t_k = k Ts                                  (integer ns)
-    pose, vel = feedback.measure(twin, t_k)     (what the controller sees; truth for now)
+    pose, vel = feedback.measure(twin, t_k)     (what the controller sees: truth or estimate)
     ref = trajectory.sample(t_k)
     out = controller.step(t_k, pose, vel, ref)
     twin.step(out.u, Ts)                        (actuator limit + zero-order hold + RK4)
@@ -75,8 +75,8 @@ def make_feedback(trial: TrialSpec) -> Feedback:
 
     ``"truth"``: true state. ``"estimate"``: the twin's sensors through the estimator, the
     same classes the twin and estimator nodes run (:class:`mwomr_hil.nodes.placeholder.
-    EstimatorFeedback`: issue 3's placeholder, ideal sensors + pass-through estimator), so that
-    the lockstep run over Zenoh gives the same floats.
+    EstimatorFeedback`: the sensor models or ideal sensors, and the trial's estimator, by
+    default the EKF), so that the lockstep run over Zenoh gives the same floats.
     """
     if trial.feedback == "truth":
         return TruthFeedback()

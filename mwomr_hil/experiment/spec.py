@@ -77,7 +77,8 @@ class TrialSpec:
     windows: tuple[MetricWindow, ...] = (MetricWindow("whole"),)
     gates: Gates | None = None
     robot_id: str = "mwomr0"
-    timeouts: dict[str, float] = field(default_factory=dict)  # lockstep_s, deadman_s, startup_s
+    timeouts: dict[str, float] = field(default_factory=dict)  # lockstep_s, deadman_s,
+    # startup_s, stall_s (docs/experiments.md)
     warnings: tuple[str, ...] = ()  # parameter-checker warnings for this trial's controller
     #: with ``seeds:`` in the YAML, the controller's trial name this repeat belongs to (its
     #: ``plant.seed`` is the repeat's seed); None for a trial that is not repeated
