@@ -650,3 +650,108 @@ def test_bridge_node_whose_bus_io_ended_stays_faulted_through_prepare_and_start(
             assert node.state == "faulted"  # and the next trial faults on it too
     finally:
         r.close()
+
+
+@pytest.mark.parametrize("kind", ["can", "serial"])
+def test_next_trials_first_command_ahead_of_its_sample_is_held_for_it(tmp_path, kind) -> None:
+    """Two lockstep trials back to back behind the bridge (``feedback: truth``), with the
+    race of the second trial's start provoked: its first command reaches the bridge node
+    before the bridge has read that trial's first sample (the truth leaves the emulated board
+    before the sample's frames). A lockstep trial runs faster than real time, so the first
+    trial's last stamps (epoch 1 + 40 ms here) are past the second trial's epoch (epoch 1 +
+    20 ms); the bridge used to judge the command against the first trial's last sample,
+    found it not ahead and sent it at once with that sample's counter (4), and the MCU,
+    waiting for RefCounter 5, timed out ('no command answering sample 200', 3 of 20 runs of
+    ci_smoke behind either bus). The new epoch now forgets the old trial's samples
+    (Bridge.set_epoch, on 'prepare'), so the command is held for its sample. Real bridge
+    node, real transport; the bridge's I/O is pumped by hand to fix the order."""
+    from mwomr_hil.msgs.codec import ns_to_time
+    from mwomr_hil.msgs.types import TrialControl, WheelCommand
+    from mwomr_hil.nodes.bridge_node import BridgeNode
+    from mwomr_hil.nodes.runtime import ZenohOptions
+    r = Rig(kind, tmp_path, stamp_mode="mcu")
+    r.mcu.config = McuConfig(sample_period_ns=PERIOD_NS, mode="lockstep", clock="sim",
+                             lockstep_timeout_s=1.0)
+    n = 5
+    e1 = 1_700_000_000_000_000_000
+    e2 = e1 + 20_000_000  # trial 1 (5 steps, 50 ms simulated) took 20 ms of wall time
+    try:
+        with ZenohOptions(mode="peer", multicast_scouting=False).open() as s:
+            node = BridgeNode(s, "bridge2trials", r.bridge)  # not opened: no I/O thread
+            try:
+                def control(command: str, trial: str, epoch: int = 0) -> None:
+                    node.on_trial_control(TrialControl(
+                        timestamp=ns_to_time(1), seq=0, command=command,  # type: ignore[arg-type]
+                        trial=trial, epoch_ns=epoch, digest=""), 0)
+
+                def answer(stamp: int) -> None:
+                    node.on_command(WheelCommand(timestamp=ns_to_time(stamp), seq=0,
+                                                 u=[1.0, 1.0, 1.0, 1.0]), 0)
+
+                def sample() -> EncoderReading:
+                    (enc,) = r.pump(EncoderReading)
+                    r.pump(ImuReading)
+                    r.pump(AppliedReading)  # the last frame of the sample
+                    return enc
+
+                control("prepare", "t1", e1)
+                control("start", "t1", e1)
+                r.mcu.start_lockstep()
+                for k in range(n):
+                    enc = sample()  # the usual order: the sample, then its command
+                    assert (enc.counter, enc.stamp_ns) == (k, e1 + k * PERIOD_NS)
+                    answer(enc.stamp_ns)
+                    assert r.mcu.lockstep_step(send_next=k < n - 1)
+                control("stop", "t1")
+                assert e1 + (n - 1) * PERIOD_NS > e2  # trial 1's last stamp: past epoch 2
+                # trial 2: a new twin, the MCU (= trial) clock at 0 again
+                control("prepare", "t2", e2)
+                control("prepare", "t2", e2)  # the manager repeats it: nothing changes
+                control("start", "t2", e2)
+                r.mcu.robot = EmulatedRobot(Twin(PAPER, physics_rate_hz=1000.0))
+                r.mcu.start_lockstep()  # sample 5, MCU time 0: stamp e2
+                answer(e2)  # the provoked race: before the bridge read sample 5's frames
+                for k in range(3):
+                    enc = sample()
+                    assert (enc.counter, enc.stamp_ns) == (n + k, e2 + k * PERIOD_NS)
+                    if k:
+                        answer(enc.stamp_ns)
+                    assert r.mcu.lockstep_step(), k  # before: LockstepTimeout at k = 0
+                assert r.mcu.last_ref == n + 2
+                assert r.bridge.counters["held_for_sample"] == 1  # held, not sent with 4
+                assert r.bridge.error_counts().get("held_timeout", 0) == 0
+                assert r.bridge.counters["stray_frames"] == 0
+            finally:
+                node.close()
+    finally:
+        r.close()
+
+
+def test_bridge_epoch_forgets_the_old_trials_samples_only_for_mcu_stamps() -> None:
+    """Bridge.set_epoch: a new epoch in stamp_mode "mcu" drops the last sample, the stamp ->
+    counter map and a command still held for an old sample; the same epoch again or host
+    stamps keep them."""
+    sink = _Sink()
+    proto = sink.protocol
+    b = Bridge(sink, load_profile("paper_robot"),  # type: ignore[arg-type]
+               BridgeConfig(stamp_mode="mcu", epoch_ns=0))
+    for f in _sample_frames(proto, 4, 40_000, [0] * 4, [0.0] * 4):
+        b.handle_frame(f)
+    b.command([1.0, 0, 0, 0], stamp_ns=50_000_000)  # held for sample 5
+    b.set_epoch(0)  # the same epoch (a repeated 'prepare'): nothing forgotten
+    assert b._held is not None and b._sample is not None
+    b.set_epoch(30_000_000)
+    assert b.config.epoch_ns == 30_000_000
+    assert b._held is None and b._sample is None and not b._stamp_to_counter
+    assert b.counters["held_dropped"] == 1
+    b.command([2.0, 0, 0, 0], stamp_ns=30_000_000)  # before the first sample of the epoch:
+    assert sink.commands() == [] and b.counters["held_for_sample"] == 2  # held for it
+    b.handle_frame(_sample_frames(proto, 5, 0, [0] * 4, [0.0] * 4)[0])  # MCU time 0
+    cmds = sink.commands()
+    assert [(c["RefCounter"], c["Enable"]) for c in cmds] == [(5, 1)] * 2
+    assert cmds[0]["VoltageCh1"] == 2.0  # the held command of the old epoch never went out
+    h = Bridge(_Sink(), load_profile("paper_robot"), BridgeConfig())  # type: ignore[arg-type]
+    for f in _sample_frames(proto, 4, 40_000, [0] * 4, [0.0] * 4):
+        h.handle_frame(f)
+    h.set_epoch(30_000_000)  # host stamps do not depend on it
+    assert h._sample is not None and h._stamp_to_counter

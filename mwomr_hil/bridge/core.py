@@ -36,7 +36,7 @@ import threading
 import time
 from collections import Counter, OrderedDict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Union
 
 import numpy as np
@@ -282,6 +282,33 @@ class Bridge:
             self._send_channels(self.profile.to_channels(arr), enable=True,
                                 ref=self._ref_counter(stamp_ns))
         return True
+
+    def set_epoch(self, epoch_ns: int) -> None:
+        """A trial's epoch (its ``prepare``/``start``): in stamp_mode "mcu" the stamps of the
+        next samples are ``epoch_ns + MCU time``.
+
+        A new epoch begins a new stamp space, so the samples of the previous one are
+        forgotten (the last sample, stamp -> counter, a command held for one of them): a
+        lockstep trial that runs faster than real time ends with stamps past the next
+        trial's epoch, and against that last sample the next trial's first command (stamped
+        ``epoch_ns``, reaching the bridge before sample 0's frames under ``feedback: truth``)
+        did not look ahead and went out at once with the previous trial's last counter. The
+        MCU waited for its own counter and the trial faulted at its first step. Call it
+        before the trial's first sample can come: the node does on 'prepare' (lockstep: the
+        manager sends 'start', after which the board sends sample 0, only once the bridge is
+        ready) or on 'start' (real time, whose 'prepare' has no epoch: sample 0 is 200 ms
+        later). The same epoch again (a repeated 'prepare', then 'start') changes nothing."""
+        with self._tx_lock:  # one step against command()'s _ahead / hold, on another thread
+            if epoch_ns == self.config.epoch_ns:
+                return
+            self.config = replace(self.config, epoch_ns=int(epoch_ns))
+            if self.config.stamp_mode != "mcu":
+                return  # host stamps do not depend on the epoch: the samples stay valid
+            self._sample = None
+            self._stamp_to_counter.clear()
+            if self._held is not None:  # for a sample of the old epoch: never sent now
+                self._held = None
+                self.counters["held_dropped"] += 1
 
     def _zero_instead(self, stamp_ns: int | None) -> None:
         """A refused command: zero now, and an older command still held for its sample

@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import sys
 import threading
-from dataclasses import replace
 from typing import Any, ClassVar
 
 import zenoh
@@ -219,7 +218,11 @@ class BridgeNode(Node):
     def on_trial_control(self, msg: TrialControl, arrival_ns: int) -> None:
         self._flush_can()  # a batch ends at each trial boundary (the MCAP of each trial)
         if msg.epoch_ns and msg.command in ("prepare", "start"):
-            self.bridge.config = replace(self.bridge.config, epoch_ns=msg.epoch_ns)
+            # before this node says ready (the manager sends 'start' only then, and only
+            # after 'start' does the board send the trial's first sample): the previous
+            # trial's samples are forgotten (Bridge.set_epoch), so the trial's first command
+            # is held for its sample even when it comes before that sample's frames
+            self.bridge.set_epoch(msg.epoch_ns)
         if msg.command == "prepare":
             self.trial = msg.trial
             self._spec = self.trials.get(msg.trial)
