@@ -11,6 +11,7 @@ import random
 import threading
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -755,3 +756,37 @@ def test_bridge_epoch_forgets_the_old_trials_samples_only_for_mcu_stamps() -> No
         h.handle_frame(f)
     h.set_epoch(30_000_000)  # host stamps do not depend on it
     assert h._sample is not None and h._stamp_to_counter
+
+
+def test_lockstep_timeout_says_what_the_host_sent(tmp_path) -> None:
+    """The MCU's lockstep fault names what came from the host since the sample: nothing
+    (no bridge), heartbeats only (the bridge is up, no command reached it), or commands for
+    another sample and zeros (it used to ask 'is the bridge running?' in every case, also
+    when the bridge was up and sent the wrong counter)."""
+    from mwomr_hil.bridge.mcu_emulator import LockstepTimeout
+    r = Rig("serial", tmp_path)
+    try:
+        r.mcu.config = replace(r.mcu.config, lockstep_timeout_s=0.2)
+        r.mcu.start_lockstep()  # sample 0
+        with pytest.raises(LockstepTimeout) as exc:
+            r.mcu.lockstep_step()
+        assert str(exc.value) == (
+            "no command answering sample 0 within 0.2 s: no command since it; nothing from "
+            "the host ever (is the bridge running, on this bus?)")
+        r.bridge.maintain()  # a heartbeat
+        with pytest.raises(LockstepTimeout) as exc:
+            r.mcu.lockstep_step()
+        assert str(exc.value).endswith(
+            ": no command since it; the bridge is up (its frames arrive): is the controller "
+            "answering?")
+        r.bridge._send_channels(np.ones(4), enable=True, ref=255)  # another sample's counter
+        r.bridge._send_zero()
+        with pytest.raises(LockstepTimeout) as exc:
+            r.mcu.lockstep_step()
+        assert str(exc.value) == (
+            "no command answering sample 0 within 0.2 s: the MCU latched 1 drive command(s) "
+            "for another sample (the last with RefCounter 255) and 1 zero(s) (Enable 0: the "
+            "bridge's deadman or a refused command) since it; the bridge is up (its frames "
+            "arrive): its commands carried another sample's counter")
+    finally:
+        r.close()

@@ -225,6 +225,12 @@ class McuEmulator:
         self._next_version = 0
         self._status_dirty = True
         self.host_state = -1
+        self._host_rx_ns: int | None = None  # monotonic, last frame from the host
+        #: commands latched since the current sample went out that did not answer it:
+        #: [drive commands (Enable 1, another RefCounter), zeros (Enable 0)], and the last
+        #: drive command's RefCounter (the lockstep timeout says what the host did send)
+        self._unanswering = [0, 0]
+        self._unanswering_ref = -1
         #: called in :meth:`send_sample` after the sensors are read, before any frame is sent
         self.on_measured: Callable[["McuEmulator"], None] | None = None
         #: (monotonic ns, cause) each time the outputs went from non-zero to zero
@@ -239,6 +245,7 @@ class McuEmulator:
             self.counters["decode_errors"] += 1
             self._set_flag("CommandInvalid")
             return
+        self._host_rx_ns = self.mono_ns()
         if name == P.MOTOR_CMD_A:
             if self._pending_a is not None:
                 self.counters["unpaired"] += 1
@@ -284,6 +291,10 @@ class McuEmulator:
             self.last_drive_ns = self._last_latch_ns
         if (a["Enable"] and self._answer is None and self.last_ref == self._sample_counter):
             self._answer = self.applied.copy()  # lockstep: the command of the current step
+        elif self._answer is None:
+            self._unanswering[0 if a["Enable"] else 1] += 1
+            if a["Enable"]:
+                self._unanswering_ref = self.last_ref
         self.counters["latched"] += 1
         if self.state in (P.STATE_BOOT, P.STATE_IDLE, P.STATE_WATCHDOG):
             self.state = P.STATE_ACTIVE
@@ -376,6 +387,8 @@ class McuEmulator:
         self._send(P.APPLIED, {f"AppliedCh{i + 1}": _q(float(self.applied[i]), 0.001, 32.767)
                                for i in range(4)})
         self._sample_counter = c
+        self._unanswering = [0, 0]
+        self._unanswering_ref = -1
         self.counters["samples"] += 1
         return c
 
@@ -477,9 +490,7 @@ class McuEmulator:
             if stop is not None and stop.is_set():
                 return False
             if time.monotonic() > deadline:
-                raise LockstepTimeout(
-                    f"no command answering sample {self._sample_counter} within "
-                    f"{self.config.lockstep_timeout_s} s (is the bridge running?)")
+                raise LockstepTimeout(self._lockstep_timeout_text())
             self.poll(0.01)
             self.send_housekeeping()
         # the step's command, even if a later frame (a deadman zero) changed the outputs
@@ -492,6 +503,33 @@ class McuEmulator:
                 on_sample(self)
         self.send_housekeeping()
         return True
+
+    def _lockstep_timeout_text(self) -> str:
+        """Why no command answered the current sample, from what the host sent since it:
+        commands for another sample (``RefCounter``), only zeros (``Enable = 0``: the
+        bridge's deadman), no command, and whether the host is still heard at all (its
+        heartbeats come every 100 ms: nothing for 0.5 s means no bridge on this bus)."""
+        c = self._sample_counter
+        head = f"no command answering sample {c} within {self.config.lockstep_timeout_s} s"
+        drive, zero = self._unanswering
+        zeros = f"{zero} zero(s) (Enable 0: the bridge's deadman or a refused command)"
+        if drive:
+            got = (f"the MCU latched {drive} drive command(s) for another sample (the last "
+                   f"with RefCounter {self._unanswering_ref})"
+                   + (f" and {zeros}" if zero else "") + " since it")
+        elif zero:
+            got = f"the MCU latched only {zeros} since it"
+        else:
+            got = "no command since it"
+        rx = self._host_rx_ns
+        quiet_s = None if rx is None else (self.mono_ns() - rx) / 1e9
+        if quiet_s is None or quiet_s > 0.5:
+            return (f"{head}: {got}; nothing from the host "
+                    + ("ever" if quiet_s is None else f"for the last {quiet_s:.1f} s")
+                    + " (is the bridge running, on this bus?)")
+        why = ("its commands carried another sample's counter" if drive
+               else "is the controller answering?")
+        return f"{head}: {got}; the bridge is up (its frames arrive): {why}"
 
     def health(self) -> dict[str, Any]:
         return {"state": P.STATE_NAMES[self.state],
