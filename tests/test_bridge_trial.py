@@ -124,3 +124,34 @@ def test_ekf_on_the_sensor_models_behind_the_bridge(tmp_path: Path) -> None:
             print(f"ekf can {axis} {m}: direct {a:.6g}, behind the bridge {b:.6g} "
                   f"({(b / a - 1) * 100:+.3f} %)")
             assert b == pytest.approx(a, rel=0.10)
+
+
+@pytest.mark.parametrize("via", ["can", "serial"])
+def test_two_trials_back_to_back_behind_the_bridge(tmp_path: Path, via: str) -> None:
+    """experiments/ci_smoke.yaml behind the bridge (feedback: truth, lockstep, two
+    controllers: two trials in one run, on one twin, one bridge and one bus), 1 s each: both
+    trials run every step. The second trial used to fault at its first step in 3 of 20 runs
+    of 2 s trials on either bus ('no command answering sample 200'): lockstep runs faster
+    than real time, the first trial's last stamps were past the second trial's epoch, and
+    the bridge sent a first command that beat its sample's frames with the first trial's
+    last counter (Bridge.set_epoch now forgets the old trial's samples). This test is the
+    real run; it hits that race only sometimes, so the deterministic regression test is
+    tests/test_bridge_core.py::test_next_trials_first_command_ahead_of_its_sample_is_held_for_it.
+    """
+    exp = yaml.safe_load((ROOT / "experiments" / "ci_smoke.yaml").read_text())
+    exp["name"] = f"two-trials-{via}"
+    exp["plant"]["via"] = via
+    exp["duration_s"] = 1.0
+    exp.pop("pass", None)  # gates from 1 s on: not what is tested here
+    assert len(exp["controllers"]) == 2 and exp["feedback"] == "truth"
+    cfg = tmp_path / f"{via}.yaml"
+    cfg.write_text(yaml.safe_dump(exp))
+    out = tmp_path / via
+    p = subprocess.run([sys.executable, "-m", "mwomr_hil.cli", "run", str(cfg), "--out",
+                        str(out), "--no-figures"],
+                       capture_output=True, text=True, timeout=300)  # liveness bound
+    report = json.loads((out / "report.json").read_text())
+    got = [(t["name"], t["samples"], t["faulted"]) for t in report["trials"]]
+    assert got == [("csmc", 100, None), ("bfanftsmc", 100, None)], \
+        (got, p.stdout[-2000:], p.stderr[-2000:])
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
