@@ -486,6 +486,37 @@ def test_held_command_goes_out_after_hold_s_and_with_a_newer_command() -> None:
     assert len(h.backend.commands()) == 2 and h.counters["held_for_sample"] == 0
 
 
+def test_a_held_command_sent_at_hold_s_goes_again_when_its_sample_comes() -> None:
+    # under load the sample can come later than hold_s: the command went out with the last
+    # counter, which a lockstep board never latches for the new sample, so the trial faulted
+    # ("no command answering sample k", held_timeout 1: a helper's report); now it is sent
+    # again with the sample's counter when the sample arrives
+    now = [0]
+    sink = _Sink()
+    b = Bridge(sink, load_profile("paper_robot"),  # type: ignore[arg-type]
+               BridgeConfig(stamp_mode="mcu", epoch_ns=0, hold_s=0.02), mono_ns=lambda: now[0])
+    for f in _sample_frames(sink.protocol, 4, 40_000, [0] * 4, [0.0] * 4):
+        b.handle_frame(f)
+    b.command([2.0, 0, 0, 0], stamp_ns=50_000_000)  # answers sample 5, not received yet
+    now[0] = 20_000_000
+    b.maintain()
+    assert [c["RefCounter"] for c in sink.commands()] == [4, 4]  # at hold_s: the last counter
+    b.handle_frame(_sample_frames(sink.protocol, 5, 50_000, [0] * 4, [0.0] * 4)[0])
+    cmds = sink.commands()
+    assert [c["RefCounter"] for c in cmds] == [4, 4, 5, 5] and cmds[2]["VoltageCh1"] != 0.0
+    assert b.counters["held_resent"] == 1 and b.error_counts()["held_timeout"] == 1
+    b.handle_frame(_sample_frames(sink.protocol, 6, 60_000, [0] * 4, [0.0] * 4)[0])
+    assert len(sink.commands()) == 4  # once only
+    # a newer command in between: the old one is not sent again
+    b.command([3.0, 0, 0, 0], stamp_ns=80_000_000)  # sample 8: held
+    now[0] = 50_000_000
+    b.maintain()  # sent at hold_s with counter 6
+    b.command([4.0, 0, 0, 0], stamp_ns=60_000_000)  # a command for a known sample
+    n = len(sink.commands())
+    b.handle_frame(_sample_frames(sink.protocol, 8, 80_000, [0] * 4, [0.0] * 4)[0])
+    assert len(sink.commands()) == n and b.counters["held_resent"] == 1
+
+
 def test_unknown_mcu_state_is_named_and_counted_and_a_failing_frame_keeps_the_loop() -> None:
     sink = _Sink()
     proto = sink.protocol

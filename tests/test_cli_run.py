@@ -103,22 +103,28 @@ def test_report_command_errors_clearly(tmp_path: Path) -> None:
             or "missing.mcap: no such file" in p.stderr), p.stderr
 
 
-def test_duration_is_checked_like_the_file_s_own(tmp_path: Path) -> None:
-    # a fault at 3-4 s: valid for the file's 5 s; with --duration 2.5 it could never fire.
-    # `check` rejected it in the file but `run --duration` ran it (and the report listed a
-    # fault that never acted); now both apply the same rule (config._cross_checks)
+def test_duration_leaves_out_what_starts_after_the_new_end(tmp_path: Path) -> None:
+    # a fault at 3-4 s: valid for the file's 5 s. With --duration 2.5 it could never act,
+    # yet the report listed it with an empty window (a reviewer's report); now it is left
+    # out with a note. A gate that starts after the new end is still an error (no verdict).
     exp = tmp_path / "fault.yaml"
     text = SMOKE.read_text().replace("\n  u_max: 7\n", "\n  u_max: 7\n  faults: [{type: "
                                      "motor_gain, factor: 0.5, start_s: 3, end_s: 4}]\n")
     exp.write_text(text)
-    line = next(i for i, ln in enumerate(text.splitlines(), 1) if "motor_gain" in ln)
     assert cli("check", str(exp)).returncode == 0
-    p = cli("run", str(exp), "--out", str(tmp_path / "o"), "--inprocess", "--duration", "2.5")
+    p = cli("run", str(exp), "--out", str(tmp_path / "o"), "--inprocess", "--duration", "2.5",
+            "--no-figures", "--only", "csmc")
+    assert p.returncode == 0, p.stderr
+    assert ("warning: --duration 2.5: plant.faults[0] (motor_gain; never acts, no window) "
+            "starts at 3 s, at or after the new end: left out of this run") in p.stderr
+    rep = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert not any(w.startswith("fault1") for w in rep["trials"][0]["windows"]), rep
+    assert any("left out of this run" in w for w in rep["warnings"])
+    p = cli("run", str(exp), "--out", str(tmp_path / "o2"), "--inprocess", "--duration", "1")
     assert p.returncode == 2, p.stderr
-    assert f"{exp}:{line}:" in p.stderr and "plant.faults[0].start_s: the fault starts at 3 s, " \
-        "at or after the end of the trial (duration_s = 2.5)" in p.stderr
-    assert "(checked with --duration 2.5 s in place of the file's duration_s)" in p.stderr
-    assert not (tmp_path / "o" / "report.json").exists()
+    assert "pass.after_s: after_s (1 s) must be before the end of the trial (duration_s = 1)" \
+        in p.stderr and "(checked with --duration 1 s in place of the file's duration_s)" \
+        in p.stderr
 
 
 def test_an_unwritable_report_is_found_before_the_trials_run(tmp_path: Path) -> None:

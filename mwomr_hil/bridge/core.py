@@ -187,6 +187,10 @@ class Bridge:
         self._mode = P.MODE_DUTY if profile.command == "duty" else P.MODE_VOLTAGE
         #: a command held for its sample: (logical voltages, stamp, monotonic deadline)
         self._held: tuple[np.ndarray, int, int] | None = None
+        #: a held command sent at hold_s with the last counter, and its sample's stamp: sent
+        #: again with that sample's counter when the sample comes (a lockstep board waits for
+        #: it); cleared by any newer command
+        self._late: tuple[np.ndarray, int] | None = None
         # receive side
         self._sample: _Sample | None = None
         self._last_counter = 0
@@ -234,6 +238,8 @@ class Bridge:
         arr, stamp, _ = held
         if why != "matched":
             self.counters[f"held_{why}"] += 1
+        if why == "timeout":  # sent with the last counter now, and again when its sample comes
+            self._late = (arr, stamp)
         self._send_channels(self.profile.to_channels(arr), enable=True,
                             ref=self._ref_counter(stamp))
 
@@ -269,6 +275,7 @@ class Bridge:
                 self.counters["deadman_released"] += 1
             self.last_command = arr
             self.counters["commands"] += 1
+            self._late = None  # a newer command: an older one is not sent again
             if self._held is not None:  # a newer command: the held one goes first
                 self._release_held("superseded")
             if self._ahead(stamp_ns):
@@ -306,6 +313,7 @@ class Bridge:
                 return  # host stamps do not depend on the epoch: the samples stay valid
             self._sample = None
             self._stamp_to_counter.clear()
+            self._late = None
             if self._held is not None:  # for a sample of the old epoch: never sent now
                 self._held = None
                 self.counters["held_dropped"] += 1
@@ -314,6 +322,7 @@ class Bridge:
         """A refused command: zero now, and an older command still held for its sample
         never goes out after it (it would drive the motors again)."""
         with self._tx_lock:
+            self._late = None
             if self._held is not None:
                 self._held = None
                 self.counters["held_superseded"] += 1
@@ -462,6 +471,11 @@ class Bridge:
             held = self._held
             if held is not None and held[1] <= stamp:
                 self._release_held("matched" if held[1] == stamp else "unmatched")
+            late, self._late = self._late, (self._late if self._late is not None
+                                            and self._late[1] > stamp else None)
+            if late is not None and late[1] == stamp:  # its sample came after hold_s:
+                self.counters["held_resent"] += 1  # the board (lockstep) waits for this one
+                self._send_channels(self.profile.to_channels(late[0]), enable=True, ref=counter)
         return []
 
     def _current(self, counter: int) -> _Sample | None:
@@ -579,6 +593,7 @@ class Bridge:
             if not self.link_up:
                 return
             self.link_up = False
+            self._late = None
             if self._held is not None:  # never sent after the outage (it would be stale)
                 self._held = None
                 self.counters["held_dropped"] += 1

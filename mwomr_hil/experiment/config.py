@@ -121,6 +121,21 @@ class _Ctx:
         self.nodes: dict[str, Node] = {}  # dotted path -> value node (for later checks)
         self.keys: dict[str, Node] = {}  # dotted path -> key node, inside free mappings
         self.constructor = yaml.constructor.SafeConstructor()
+        #: [s] ``run --duration``: what starts at or after this new end is left out, with a
+        #: note (``notes``), instead of being an error of the file
+        self.duration_override: float | None = None
+        self.notes: list[str] = []
+        self.skip_windows: set[int] = set()
+
+    def past_end(self, what: str, start: float) -> bool:
+        """Under ``--duration``: note that ``what`` (starting at ``start`` s) is left out;
+        True if so (the caller skips it), False without an override (the caller errs)."""
+        d = self.duration_override
+        if d is None:
+            return False
+        self.notes.append(f"--duration {_fmt(d)}: {what} starts at {_fmt(start)} s, at or "
+                          f"after the new end: left out of this run")
+        return True
 
     def err(self, node: Node | None, path: str, msg: str) -> None:
         line, col = (node.start_mark.line + 1, node.start_mark.column + 1) if node else (1, 1)
@@ -885,7 +900,7 @@ def _parse(text: str, source: str, duration_s: float | None) -> ExperimentSpec:
     ctx = _Ctx(source)
     doc = _top().check(ctx, node, "")
     if duration_s is not None and isinstance(doc, dict):
-        doc["duration_s"] = float(duration_s)
+        doc["duration_s"] = ctx.duration_override = float(duration_s)
     _cross_checks(ctx, doc)
     _check_subsections(ctx, doc)
     if ctx.errors:
@@ -894,6 +909,8 @@ def _parse(text: str, source: str, duration_s: float | None) -> ExperimentSpec:
     exp = _build(ctx, doc, raw)
     if ctx.errors:
         raise ConfigError(ctx.messages())
+    if ctx.notes:
+        exp = dataclasses.replace(exp, warnings=(*ctx.notes, *exp.warnings))
     return exp
 
 
@@ -943,7 +960,10 @@ def _cross_checks(ctx: _Ctx, doc: Any) -> None:
         start, end = w.get("start_s", 0.0), w.get("end_s")
         if _ok(start) and _ok(end) and end <= start:
             ctx.err_at(p + ".end_s", f"end_s ({_fmt(end)}) must be > start_s ({_fmt(start)})")
-        if _ok(start) and start >= duration:
+        if _ok(start) and start >= duration and ctx.past_end(
+                f"window {w.get('name')!r}" if _ok(w.get("name")) else p, start):
+            ctx.skip_windows.add(i)
+        elif _ok(start) and start >= duration:
             ctx.err_at(p + ".start_s" if "start_s" in w else p,
                        f"window starts at {_fmt(start)} s, at or after the end of the trial "
                        f"(duration_s = {_fmt(duration)})")
@@ -1074,6 +1094,9 @@ def _fault_windows(ctx: _Ctx, plant: PlantSpec, doc: dict[str, Any], taken: set[
     out = []
     for f in faults:
         p = f"plant.faults[{f.index}]"
+        if _ok(duration) and f.start_ns >= duration * 1e9 and ctx.past_end(
+                f"{p} ({f.type}; never acts, no window)", f.start_ns / 1e9):
+            continue
         if _ok(duration) and f.start_ns >= duration * 1e9:
             ctx.err_at(p + ".start_s", f"the fault starts at {_fmt(f.start_ns / 1e9)} s, at or "
                                        f"after the end of the trial (duration_s = "
@@ -1136,7 +1159,8 @@ def _build(ctx: _Ctx, doc: dict[str, Any], raw: dict[str, Any]) -> ExperimentSpe
     plant = PlantSpec(**pl, **mismatch)
 
     windows = tuple(MetricWindow(w["name"], w.get("start_s", 0.0), w.get("end_s"))
-                    for w in doc.get("windows", [])) or (MetricWindow("whole"),)
+                    for i, w in enumerate(doc.get("windows", []))
+                    if i not in ctx.skip_windows) or (MetricWindow("whole"),)
     windows += _fault_windows(ctx, plant, doc, {w.name for w in windows},
                               float(robot.u_max if plant.u_max is None else plant.u_max))
     g = doc.get("pass")
