@@ -13,11 +13,21 @@ What nobody waits for (cmd/applied, truth, tf) goes last, back to back (``Node.b
 last step's ``cmd/applied`` is published at the end.
 
 Real time (``mode: realtime``): step k runs at wall time ``epoch + k Ts``; the twin applies the
-last command it received (zero-order hold) and, when no command has arrived for
+last command it took (zero-order hold) and, when none has been taken for
 ``timeouts.deadman_s`` (default 100 ms), zeroes the motors, reports it (``cmd/applied`` with
 ``deadman: true``, a log error) and ends the trial as faulted. A step that starts more than one
 period late, or finds that the command of the previous step has not arrived, counts as a
 deadline miss.
+
+A command can only answer a step the twin has published: its stamp is the stamp of the
+sensors, clock or truth of a step (the estimate's, the controller's input's), so it is never
+later than the twin's latest published step. One stamped later (a clock error, a forged or
+corrupted message) is dropped and counted (``cmd_future_stamp`` in ``status/twin``), logged
+once per trial, and the held command stays: otherwise, in real time, it would displace every
+later command (each older than it) until the deadman tripped, and in lockstep it would be
+ignored silently. A command older than the awaited step (lockstep) or than the held command
+(real time) is dropped and counted as ``cmd_stale``. Both counts are over the node's life,
+like ``decode_errors``; a deadman fault names the commands dropped since the last one taken.
 """
 
 from __future__ import annotations
@@ -64,6 +74,14 @@ class TwinNode(TrialNode):
         self._await: int | None = None
         self._sent_wall = 0
         self._deadline = 0
+        #: [ns] stamp of the latest step this trial published (None: none yet): no command
+        #: can answer a later one
+        self._published_ns: int | None = None
+        #: commands dropped over the node's life (status counters, see the module docstring)
+        self.cmd_future_stamp = 0
+        self.cmd_stale = 0
+        #: commands dropped since the last one taken (future-stamped, stale), for the deadman
+        self._dropped_since = [0, 0]
 
     # ----------------------------------------------------------------------------- trial
     def prepare_trial(self, trial: TrialSpec) -> None:
@@ -82,12 +100,16 @@ class TwinNode(TrialNode):
         self._applied = None
         self._k = 0
         self._await = None
+        self._published_ns = None
+        self._dropped_since = [0, 0]
 
     def start_trial(self) -> None:
         assert self.spec is not None
         if self.spec.mode == "realtime" and not self.epoch_ns:
             self.epoch_ns = now_ns()
         self._cmd = None
+        self._published_ns = None
+        self._dropped_since = [0, 0]
         # the deadman counts from step 0 (in real time the epoch is a little ahead of start)
         self._start_wall = max(now_ns(), self.epoch_ns)
         self.note(f"trial {self.trial!r}: {self.spec.mode}, {self.n_steps} steps of "
@@ -100,19 +122,54 @@ class TwinNode(TrialNode):
         self._await = None
 
     # ------------------------------------------------------------------------------ inputs
+    def status_counters(self) -> dict[str, int]:
+        """The fault counters, and the commands dropped (see the module docstring)."""
+        return {**super().status_counters(), "cmd_future_stamp": self.cmd_future_stamp,
+                "cmd_stale": self.cmd_stale}
+
     def on_command(self, msg: WheelCommand, arrival_ns: int) -> None:
         if self.state != "running":
             return
+        stamp = time_to_ns(msg.timestamp)
+        latest = self._published_ns
+        if latest is None or stamp > latest:  # answers no step published yet
+            self._drop_future(msg, stamp, latest)
+            return
         stamp_ns = self._await
         if stamp_ns is not None:  # lockstep: the command of this step ends it
-            if time_to_ns(msg.timestamp) == stamp_ns:
+            if stamp == stamp_ns:
                 self._await = None
                 self._apply(stamp_ns, msg.u, msg.seq, arrival_ns - self._sent_wall)
                 self._lockstep_next()
+            else:  # older than the awaited step (a later one is later than the latest)
+                self._drop_stale(msg, stamp, stamp_ns, "the awaited step")
             return
         cur = self._cmd
-        if cur is None or time_to_ns(msg.timestamp) >= time_to_ns(cur[0].timestamp):
+        if cur is None or stamp >= time_to_ns(cur[0].timestamp):
             self._cmd = (msg, arrival_ns)
+            self._dropped_since = [0, 0]
+        else:
+            self._drop_stale(msg, stamp, time_to_ns(cur[0].timestamp), "the held command")
+
+    def _drop_future(self, msg: WheelCommand, stamp: int, latest: int | None) -> None:
+        self.cmd_future_stamp += 1
+        self._dropped_since[0] += 1
+        when = (f"{(stamp - latest) / 1e9:.6g} s after the latest step published (t = "
+                f"{(latest - self.epoch_ns) / 1e9:.6g} s)" if latest is not None
+                else "before the trial's first step was published")
+        self.warn_once(f"cmd-future:{self.trial}", (
+            f"trial {self.trial!r}: dropped cmd/wheels seq {msg.seq} stamped {stamp} ns, "
+            f"{when}: a command answers a published step, so it cannot be stamped later; "
+            "the held command stays (counted in status/twin counters cmd_future_stamp; "
+            "logged once per trial)"))
+
+    def _drop_stale(self, msg: WheelCommand, stamp: int, ref: int, what: str) -> None:
+        self.cmd_stale += 1
+        self._dropped_since[1] += 1
+        self.warn_once(f"cmd-stale:{self.trial}", (
+            f"trial {self.trial!r}: dropped cmd/wheels seq {msg.seq} stamped {stamp} ns, "
+            f"{(ref - stamp) / 1e9:.6g} s older than {what} (counted in status/twin "
+            "counters cmd_stale; logged once per trial)"))
 
     # -------------------------------------------------------------------------------- loop
     def run(self) -> int:
@@ -165,6 +222,7 @@ class TwinNode(TrialNode):
         """Step k's messages: the sensors (each as soon as it is produced), the clock (the
         step's sensor data is complete: the EKF publishes on it, issue 4), then, back to back,
         what only the recorder reads (cmd/applied of step k-1, truth, tf)."""
+        self._published_ns = stamp_ns  # first: a command for it may arrive at once
         self.publish_sensors(self.epoch_ns)
         self.out[keys.CLOCK].put(Clock(timestamp=ns_to_time(stamp_ns), seq=0, step=self._k,
                                        steps=self.n_steps, period_ns=self.period_ns,
@@ -229,6 +287,11 @@ class TwinNode(TrialNode):
             self._flush_applied()
             what = (f"last command (seq {cmd[0].seq}) arrived {since / 1e6:.1f} ms ago"
                     if cmd is not None else f"no command in the first {since / 1e6:.1f} ms")
+            future, stale = self._dropped_since
+            if future or stale:  # commands came, but none could be taken
+                what += (f"; {future + stale} dropped since: {future} stamped after the "
+                         f"latest step published (cmd_future_stamp), {stale} older than the "
+                         "held one (cmd_stale)")
             self.fault(f"deadman: {what} (timeouts.deadman_s = {self.deadman_ns / 1e9:g} s); "
                        f"motors zeroed at t = {(stamp_ns - self.epoch_ns) / 1e9:.6g} s")
             return
