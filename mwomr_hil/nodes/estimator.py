@@ -12,6 +12,14 @@ step arrives (after the step's sensor messages, from the same publisher) if ``up
 return the step's estimate: any sensor sample may be missing, so the samples alone cannot
 tell that a step is complete. The in-process runner calls ``end_of_step`` after the step's
 samples, in the same order.
+
+Health: the estimator drops and counts what makes no sense to it (a scan with no bearing
+span, 1e308 rad/s wheel speeds, an out-of-order sample: its ``health()``, e.g.
+``lidar.invalid.geometry``); ``status/estimator`` carries those counters, each integer one
+as ``algo.<key>`` (:data:`HEALTH_PREFIX`), beside the node's own. They count over the last
+prepared trial (the algorithm is built anew, from zero, by each ``prepare``) and stay in the
+status after it ends, so the trial's final status (what the recorder keeps) has them; a key
+appears at its first count. Messages that do not decode are counted in ``decode_errors``.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any, ClassVar
 
+import numpy as np
 import zenoh
 
 from ..estimation.pluggable import estimator_type
@@ -28,6 +37,19 @@ from ..msgs.codec import time_to_ns
 from .convert import estimate_to_message, message_to_sample
 from .placeholder import Estimator, make_estimator
 from .trial_node import TrialNode
+
+#: prefix of the estimator algorithm's health counters in ``status/estimator``
+HEALTH_PREFIX = "algo."
+
+
+def health_counters(algo: Any) -> dict[str, int]:
+    """``algo.health()``'s integer counters as status counters (``algo.<key>``); values that
+    are not integers (the EKF's last scan fit, a rate) are left out; {} without ``health``."""
+    health = getattr(algo, "health", None)
+    if health is None:
+        return {}
+    return {HEALTH_PREFIX + str(k): int(v) for k, v in health().items()
+            if isinstance(v, (int, np.integer)) and not isinstance(v, bool)}
 
 
 #: the input keys an estimator type reads (any other type: every sensor key and the clock).
@@ -77,13 +99,22 @@ class EstimatorNode(TrialNode):
             self.SUBSCRIBES = {k: v for k, v in every.items() if k in need}
         super().__init__(session, trials, robot, **kw)
         self.algo: Estimator | None = None
+        #: the last prepared trial's algorithm, kept after the trial for its health counters
+        self._health_of: Any = None
 
     def prepare_trial(self, trial: TrialSpec) -> None:
+        self._health_of = None
         self.algo = make_estimator(trial.estimator, trial.robot, trial=trial)
         self.algo.reset()
+        self._health_of = self.algo
 
     def stop_trial(self, reason: str) -> None:
         self.algo = None
+
+    def status_counters(self) -> dict[str, int]:
+        """The node's counters and its algorithm's health (``algo.<key>``, see the module
+        docstring)."""
+        return {**super().status_counters(), **health_counters(self._health_of)}
 
     def on_sensor(self, msg: Any, arrival_ns: int) -> None:
         if not self.active or self.algo is None:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections import Counter
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -124,6 +125,11 @@ class Estimator(ABC):
     def describe(self) -> dict[str, Any]:
         return {"name": self.name, **self.config}
 
+    def health(self) -> dict[str, Any]:
+        """Counters of what it was given and what it dropped (``{source}.invalid.{why}``, ...):
+        the estimator node publishes the integer ones in its status (``algo.<key>``)."""
+        return {}
+
 
 class PassThroughEstimator(Estimator):
     """Placeholder: the pose sensor's pose, the velocity from the wheel speeds by Eq. (7).
@@ -131,6 +137,12 @@ class PassThroughEstimator(Estimator):
     An estimate is produced once both the pose and the wheel speeds of the same stamp are in
     (in either order, samples of several stamps may interleave), so the result does not depend
     on message arrival order.
+
+    :meth:`health` counts what it was given and what it dropped: ``<kind>.received``,
+    ``<kind>.duplicate`` (a second unmatched sample of one stamp: the earlier one is
+    replaced), ``<kind>.unmatched_dropped`` (the oldest unmatched sample, past
+    :attr:`PENDING`), with ``<kind>`` ``pose_sensor`` or ``encoders``; ``imu.ignored``,
+    ``lidar.ignored``, ``unknown_sample`` for the samples it does not use.
     """
 
     #: unmatched samples kept per kind (the oldest are dropped)
@@ -148,25 +160,36 @@ class PassThroughEstimator(Estimator):
     def reset(self) -> None:
         self._poses: dict[int, PoseSample] = {}
         self._speeds: dict[int, WheelSpeedSample] = {}
+        self.counters: Counter[str] = Counter()
 
     def update(self, sample: Sample) -> Estimate | None:
         if isinstance(sample, PoseSample):
-            mine, other = self._poses, self._speeds
+            mine, other, kind = self._poses, self._speeds, "pose_sensor"
         elif isinstance(sample, WheelSpeedSample):
-            mine, other = self._speeds, self._poses
+            mine, other, kind = self._speeds, self._poses, "encoders"
         else:
+            self.counters["imu.ignored" if isinstance(sample, ImuSample) else "lidar.ignored"
+                          if isinstance(sample, LidarScan) else "unknown_sample"] += 1
             return None
+        self.counters[f"{kind}.received"] += 1
         match = other.pop(sample.t_ns, None)
         if match is None:
+            if sample.t_ns in mine:
+                self.counters[f"{kind}.duplicate"] += 1
             mine[sample.t_ns] = sample  # type: ignore[assignment]
             if len(mine) > self.PENDING:
                 del mine[min(mine)]
+                self.counters[f"{kind}.unmatched_dropped"] += 1
             return None
         p, w = (sample, match) if isinstance(sample, PoseSample) else (match, sample)
         assert isinstance(p, PoseSample) and isinstance(w, WheelSpeedSample)
         pose = np.array(p.pose, dtype=float)
         vel = wheel_to_global(np.array(w.omega, dtype=float), p.pose[2], self.robot)  # Eq. (7)
         return Estimate(p.t_ns, pose, vel)
+
+    def health(self) -> dict[str, int]:
+        """The counters of the class docstring (a key appears at its first count)."""
+        return dict(self.counters)
 
 
 class ModelSensors:
