@@ -139,13 +139,20 @@ def command(stamp_ns: int, seq: int) -> bytes:
     return encode(WheelCommand(timestamp=ns_to_time(stamp_ns), seq=seq, u=list(U)))
 
 
-def start_twin(procs: Procs, tmp_path: Path, mode: str, duration: float
-               ) -> tuple[object, str, object, str]:
+#: [s] timeouts.deadman_s of these tests: 5x the default 0.1 s (the reviewer's), so that a
+#: scheduling stall of this 2-core machine cannot trip it (one test run out of several
+#: faulted at 0.1 s); the reproduction still fails on the old code with it (the future
+#: command is held from step 100 on: the deadman trips at step ~150 of 200)
+DEADMAN_S = 0.5
+
+
+def start_twin(procs: Procs, tmp_path: Path, mode: str, duration: float,
+               lockstep_s: float = 2.0) -> tuple[object, str, object, str]:
     """A twin node process connected to a fresh endpoint: (trial, robot, its process, the
     endpoint the test's session listens on)."""
     robot = robot_id()
     cfg = write_experiment(tmp_path / "exp.yaml", robot=robot, mode=mode, duration=duration,
-                           deadman_s=0.1)  # the default timeouts.deadman_s
+                           deadman_s=DEADMAN_S, lockstep_s=lockstep_s)
     _, trials, _ = load_trials(cfg)
     ep = endpoint()
     p = procs.start_node("twin", cfg, isolated(connect=(ep,)))
@@ -161,14 +168,18 @@ def warnings_about(d: Driver, counter: str) -> list[Log]:
 def test_realtime_future_stamped_command_is_dropped_counted_and_keeps_the_held_one(
         tmp_path: Path, procs: Procs) -> None:
     """The reviewer's reproduction (defect 3). Before the fix: cmd_seq stayed 100 from step
-    101 on, 0.5 V was held ~100 ms and the trial faulted 'deadman: last command (seq 100)
-    arrived 109.2 ms ago' although a command came every 10 ms."""
+    101 on, 0.5 V was held until the deadman (the reviewer's 0.1 s) and the trial faulted
+    'deadman: last command (seq 100) arrived 109.2 ms ago' although a command came every
+    10 ms."""
     trial, robot, p, ep = start_twin(procs, tmp_path, "realtime", 2.0)
     n = trial.n_steps  # type: ignore[attr-defined]
-    assert n == 200  # 2 s at 100 Hz
+    period = trial.control_period_ns  # type: ignore[attr-defined]
+    assert n == 200 and period == 10_000_000  # 2 s at 100 Hz
 
     def answer(step: int, stamp: int) -> list[bytes]:
-        if step in (100, 150):  # instead of the step's command (the second: the log once)
+        # instead of the step's command; the second (not logged: once per trial) after the
+        # deadman would have tripped on the first before the fix (step 150)
+        if step in (100, 170):
             return [future_payload(step)]
         return [command(stamp, step)]
 
@@ -182,7 +193,7 @@ def test_realtime_future_stamped_command_is_dropped_counted_and_keeps_the_held_o
         assert end.state == "done", (end, log_of(p))
         final = d.last()
         assert final is not None
-        # at steps 100 and 150; none stale (the regular ones are in order)
+        # at steps 100 and 170; none stale (the regular ones are in order)
         assert final.counters["cmd_future_stamp"] == 2, final.counters
         assert final.counters["cmd_stale"] == 0, final.counters
         assert final.msgs_in[keys.CMD] == n  # every command was received (and handled)
@@ -190,15 +201,15 @@ def test_realtime_future_stamped_command_is_dropped_counted_and_keeps_the_held_o
         assert [a.seq for a in applied] == list(range(n))  # every step applied, none zeroed
         assert not any(a.deadman for a in applied)
         # the dropped ones were never applied nor held; the held (older) command stayed
-        assert not any(a.cmd_seq in (100, 150) or a.u == FUTURE_U for a in applied)
+        assert not any(a.cmd_seq in (100, 170) or a.u == FUTURE_U for a in applied)
         # after step 100 the commands of later steps were taken again (before the fix,
-        # cmd_seq stayed 100): the held seq never goes back, and the last steps carry the
-        # commands of the steps just before (within the deadman's 10 periods, as it never
+        # cmd_seq stayed 100): the held seq never goes back, and the last step carries a
+        # command of the steps just before (within the deadman's 50 periods, as it never
         # tripped)
         seqs = [a.cmd_seq for a in applied]
         assert seqs == sorted(seqs)
-        assert seqs[-1] >= n - 1 - 10, seqs[-20:]
-        assert any(101 <= c < 150 for c in seqs) and any(c > 150 for c in seqs)
+        assert seqs[-1] >= n - 1 - round(DEADMAN_S * 1e9 / period), seqs[-20:]
+        assert any(101 <= c < 170 for c in seqs) and any(c > 170 for c in seqs)
         warned = warnings_about(d, "cmd_future_stamp")
         assert len(warned) == 1, [m.message for m in warned]  # once per trial
         assert "seq 100 stamped 10000000000000000000 ns" in warned[0].message
@@ -279,7 +290,7 @@ def test_realtime_deadman_names_the_commands_it_dropped(tmp_path: Path, procs: P
     """Every command future-stamped from step 30 on (a controller stamping with a clock of
     its own, say): none can be taken, so the deadman trips, and its reason says that
     commands did arrive but were dropped, and why (not only 'last command ... ago')."""
-    trial, robot, p, ep = start_twin(procs, tmp_path, "realtime", 1.0)
+    trial, robot, p, ep = start_twin(procs, tmp_path, "realtime", 1.0)  # 100 steps
     period = trial.control_period_ns  # type: ignore[attr-defined]
 
     def answer(step: int, stamp: int) -> list[bytes]:
@@ -296,12 +307,43 @@ def test_realtime_deadman_names_the_commands_it_dropped(tmp_path: Path, procs: P
         assert "deadman: last command (seq 29) arrived" in end.reason, end.reason
         m = end.reason.split("; ")[1]
         assert "stamped after the latest step published" in m, end.reason
-        dropped = int(m.split(" dropped since: ")[0])
-        # one answer per step published: steps 30.., and the deadman (0.1 s = 10 periods)
-        # trips at step 40 at the latest (t_40 - t_29 = 110 ms > 100 ms), before step 40's
-        # answer can be handled (the step holds the dispatch lock): at most 10 dropped
-        assert 1 <= dropped <= 10, end.reason
-        assert f"{dropped} stamped after" in m and "0 older than the held one" in m, end.reason
+        dropped = int(m.split(" dropped since the last command taken: ")[0])
+        assert f"{dropped} stamped after" in m and "0 older than the held command" in m, \
+            end.reason
+        # one answer per step published: steps 30 up to the step that tripped, whose own
+        # answer comes after the fault (the step holds the dispatch lock), so at most
+        # trip - 30 were dropped
+        trip = round(float(end.reason.rsplit("motors zeroed at t = ", 1)[1].split(" s")[0])
+                     * 1e9 / period)
+        assert 1 <= dropped <= trip - 30, end.reason
         final = d.last()
         assert final is not None and final.counters["cmd_future_stamp"] == dropped, final
+        assert procs.stop(p) == 0, log_of(p)
+
+
+def test_lockstep_timeout_names_the_commands_it_dropped(tmp_path: Path, procs: Procs) -> None:
+    """Lockstep, step 20's only command stamped one period late (the next step's stamp): the
+    twin keeps waiting for step 20's and faults after timeouts.lockstep_s, naming the command
+    it dropped."""
+    trial, robot, p, ep = start_twin(procs, tmp_path, "lockstep", 1.0, lockstep_s=1.0)
+    period = trial.control_period_ns  # type: ignore[attr-defined]
+
+    def answer(step: int, stamp: int) -> list[bytes]:
+        return [command(stamp + (period if step == 20 else 0), step)]
+
+    with isolated(listen=ep).open() as s:
+        d = Driver(s, robot, answer)
+        try:
+            wait_until(lambda: "twin" in d.alive or p.poll() is not None, 30, "the twin's token")
+            end = d.run_trial(trial, time.time_ns(), 30)
+        finally:
+            d.close()
+        assert end.state == "faulted", (end, log_of(p))
+        assert end.reason.startswith("lockstep: no cmd/wheels stamped for step 20 "), end.reason
+        assert end.reason.endswith(
+            "(timeouts.lockstep_s); 1 dropped since the last command taken: 1 stamped after "
+            "the latest step published (cmd_future_stamp), 0 older than the awaited step "
+            "(cmd_stale)"), end.reason
+        applied = sorted(d.applied, key=lambda a: a.seq)
+        assert [a.cmd_seq for a in applied] == list(range(20))  # steps 0-19, then it waited
         assert procs.stop(p) == 0, log_of(p)

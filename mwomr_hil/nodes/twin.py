@@ -27,7 +27,8 @@ once per trial, and the held command stays: otherwise, in real time, it would di
 later command (each older than it) until the deadman tripped, and in lockstep it would be
 ignored silently. A command older than the awaited step (lockstep) or than the held command
 (real time) is dropped and counted as ``cmd_stale``. Both counts are over the node's life,
-like ``decode_errors``; a deadman fault names the commands dropped since the last one taken.
+like ``decode_errors``; a deadman or lockstep-timeout fault names the commands dropped since
+the last one taken.
 """
 
 from __future__ import annotations
@@ -139,6 +140,7 @@ class TwinNode(TrialNode):
         if stamp_ns is not None:  # lockstep: the command of this step ends it
             if stamp == stamp_ns:
                 self._await = None
+                self._dropped_since = [0, 0]
                 self._apply(stamp_ns, msg.u, msg.seq, arrival_ns - self._sent_wall)
                 self._lockstep_next()
             else:  # older than the awaited step (a later one is later than the latest)
@@ -162,6 +164,17 @@ class TwinNode(TrialNode):
             f"{when}: a command answers a published step, so it cannot be stamped later; "
             "the held command stays (counted in status/twin counters cmd_future_stamp; "
             "logged once per trial)"))
+
+    def _dropped_note(self) -> str:
+        """For a deadman or lockstep fault: the commands that came since the last one taken,
+        but were dropped ('' none)."""
+        future, stale = self._dropped_since
+        if not future and not stale:
+            return ""
+        lockstep = self.spec is not None and self.spec.mode == "lockstep"
+        return (f"; {future + stale} dropped since the last command taken: {future} stamped "
+                f"after the latest step published (cmd_future_stamp), {stale} older than the "
+                f"{'awaited step' if lockstep else 'held command'} (cmd_stale)")
 
     def _drop_stale(self, msg: WheelCommand, stamp: int, ref: int, what: str) -> None:
         self.cmd_stale += 1
@@ -258,7 +271,7 @@ class TwinNode(TrialNode):
             self.deadline_misses += 1
             self.fault(f"lockstep: no cmd/wheels stamped for step {self._k} (t = "
                        f"{self.twin.t_ns / 1e9:.6g} s) within {self.lockstep_ns / 1e9:g} s "
-                       "(timeouts.lockstep_s)")
+                       f"(timeouts.lockstep_s){self._dropped_note()}")
 
     def _realtime_step(self) -> None:
         stamp_ns = self.epoch_ns + self.twin.t_ns  # scheduled wall time of step k
@@ -287,11 +300,7 @@ class TwinNode(TrialNode):
             self._flush_applied()
             what = (f"last command (seq {cmd[0].seq}) arrived {since / 1e6:.1f} ms ago"
                     if cmd is not None else f"no command in the first {since / 1e6:.1f} ms")
-            future, stale = self._dropped_since
-            if future or stale:  # commands came, but none could be taken
-                what += (f"; {future + stale} dropped since: {future} stamped after the "
-                         f"latest step published (cmd_future_stamp), {stale} older than the "
-                         "held one (cmd_stale)")
+            what += self._dropped_note()
             self.fault(f"deadman: {what} (timeouts.deadman_s = {self.deadman_ns / 1e9:g} s); "
                        f"motors zeroed at t = {(stamp_ns - self.epoch_ns) / 1e9:.6g} s")
             return
