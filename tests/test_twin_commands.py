@@ -181,6 +181,8 @@ def test_realtime_future_stamped_command_is_dropped_counted_and_keeps_the_held_o
         # deadman would have tripped on the first before the fix (step 150)
         if step in (100, 170):
             return [future_payload(step)]
+        if step == 120:  # then one stamped 5 periods earlier: older than the held one
+            return [command(stamp, step), command(stamp - 5 * period, 1200)]
         return [command(stamp, step)]
 
     with isolated(listen=ep).open() as s:
@@ -193,15 +195,15 @@ def test_realtime_future_stamped_command_is_dropped_counted_and_keeps_the_held_o
         assert end.state == "done", (end, log_of(p))
         final = d.last()
         assert final is not None
-        # at steps 100 and 170; none stale (the regular ones are in order)
+        # at steps 100 and 170; the one stale at step 120 (the regular ones are in order)
         assert final.counters["cmd_future_stamp"] == 2, final.counters
-        assert final.counters["cmd_stale"] == 0, final.counters
-        assert final.msgs_in[keys.CMD] == n  # every command was received (and handled)
+        assert final.counters["cmd_stale"] == 1, final.counters
+        assert final.msgs_in[keys.CMD] == n + 1  # every command was received (and handled)
         applied = sorted(d.applied, key=lambda a: a.seq)
         assert [a.seq for a in applied] == list(range(n))  # every step applied, none zeroed
         assert not any(a.deadman for a in applied)
         # the dropped ones were never applied nor held; the held (older) command stayed
-        assert not any(a.cmd_seq in (100, 170) or a.u == FUTURE_U for a in applied)
+        assert not any(a.cmd_seq in (100, 170, 1200) or a.u == FUTURE_U for a in applied)
         # after step 100 the commands of later steps were taken again (before the fix,
         # cmd_seq stayed 100): the held seq never goes back, and the last step carries a
         # command of the steps just before (within the deadman's 50 periods, as it never
@@ -213,6 +215,9 @@ def test_realtime_future_stamped_command_is_dropped_counted_and_keeps_the_held_o
         warned = warnings_about(d, "cmd_future_stamp")
         assert len(warned) == 1, [m.message for m in warned]  # once per trial
         assert "seq 100 stamped 10000000000000000000 ns" in warned[0].message
+        stale = warnings_about(d, "cmd_stale")
+        assert len(stale) == 1 and "seq 1200" in stale[0].message
+        assert "0.05 s older than the held command" in stale[0].message  # 5 periods
         assert procs.stop(p) == 0, log_of(p)
 
 
@@ -255,7 +260,8 @@ def test_lockstep_command_for_another_step_is_dropped_and_counted(tmp_path: Path
     """Lockstep: the twin waits for the command stamped with the awaited step. At step 50 a
     command stamped one period later (the next step, not published yet) and one stamped one
     period earlier (the step before, already applied) come first: both dropped and counted
-    (before: ignored without a trace), then the step's own command ends the step."""
+    (before: ignored without a trace), then the step's own command ends the step. Each is
+    logged once per trial: once more when the trial runs again."""
     trial, robot, p, ep = start_twin(procs, tmp_path, "lockstep", 1.0)
     n = trial.n_steps  # type: ignore[attr-defined]
     period = trial.control_period_ns  # type: ignore[attr-defined]
@@ -270,19 +276,22 @@ def test_lockstep_command_for_another_step_is_dropped_and_counted(tmp_path: Path
         d = Driver(s, robot, answer)
         try:
             wait_until(lambda: "twin" in d.alive or p.poll() is not None, 30, "the twin's token")
-            end = d.run_trial(trial, time.time_ns(), 60)
+            for run in (1, 2):  # the same trial twice: the counts go on, the log again once
+                with d._lock:
+                    d.applied.clear()
+                end = d.run_trial(trial, time.time_ns(), 60)
+                assert end.state == "done", (end, log_of(p))
+                final = d.last()
+                assert final is not None
+                assert final.counters["cmd_future_stamp"] == run, final.counters
+                assert final.counters["cmd_stale"] == run, final.counters
+                applied = sorted(d.applied, key=lambda a: a.seq)
+                # step k applied the command of step k, exactly (lockstep): the others never
+                assert [a.cmd_seq for a in applied] == list(range(n))
+                assert len(warnings_about(d, "cmd_future_stamp")) == run
+                assert len(warnings_about(d, "cmd_stale")) == run
         finally:
             d.close()
-        assert end.state == "done", (end, log_of(p))
-        final = d.last()
-        assert final is not None
-        assert final.counters["cmd_future_stamp"] == 1, final.counters
-        assert final.counters["cmd_stale"] == 1, final.counters
-        applied = sorted(d.applied, key=lambda a: a.seq)
-        # step k applied the command of step k, exactly (lockstep): the two others never
-        assert [a.cmd_seq for a in applied] == list(range(n))
-        assert len(warnings_about(d, "cmd_future_stamp")) == 1
-        assert len(warnings_about(d, "cmd_stale")) == 1
         assert procs.stop(p) == 0, log_of(p)
 
 

@@ -103,6 +103,8 @@ class TwinNode(TrialNode):
         self._await = None
         self._published_ns = None
         self._dropped_since = [0, 0]
+        # the dropped-command warnings: once per trial, a trial run again included
+        self._logged_kinds -= {f"cmd-future:{trial.name}", f"cmd-stale:{trial.name}"}
 
     def start_trial(self) -> None:
         assert self.spec is not None
