@@ -20,6 +20,7 @@ from mwomr_hil.experiment.config import ConfigError, parse_experiment
 from mwomr_hil.model.params import PAPER
 from mwomr_hil.msgs import keys
 from mwomr_hil.nodes.placeholder import ImuSample, WheelSpeedSample
+from mwomr_hil.plant.sensors import SensorConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 T_NS = 10_000_000  # [ns] 100 Hz samples
@@ -213,6 +214,29 @@ def test_bad_samples_are_counted_never_raised() -> None:
                             "encoders.invalid.omega": 1, "encoders.invalid.ticks": 1,
                             "imu.received": 3, "imu.invalid": 1, "imu.invalid.non_finite": 1,
                             "imu.out_of_order": 1, "lidar.ignored": 1}
+
+
+def test_an_implausible_wheel_speed_is_invalid_not_integrated() -> None:
+    # 1e308 rad/s decoded and was integrated: the pose became [nan, inf, 0] for good and
+    # every later estimate went out as null (a helper's report); the EKF's bound (200 rad/s)
+    est = OdometryEstimator(PAPER, {"heading": "wheels"}, initial_pose=(0.0, 0.0, 0.0))
+    assert est.update(WheelSpeedSample(0, (1e308, 0.0, 0.0, 0.0))) is None
+    assert est.health()["encoders.invalid.implausible_speed"] == 1
+    est = OdometryEstimator(PAPER, {"heading": "wheels"}, initial_pose=(0.0, 0.0, 0.0))
+    # by counts: one reading of 1e6 counts (~4.8e5 rad/s over 10 ms) is a lost sample: the
+    # velocity is held, and the next good counts catch up from the last good baseline
+    e = run(est, 2, (21, 21, 21, 21), gyro=None)
+    y2 = e[-1].pose[1]
+    v = R * 21 * Q / 0.01  # [m/s]: 21 counts per 10 ms
+    assert est.update(enc(3, (10**6,) * 4)) is None  # type: ignore[arg-type]
+    assert est.health()["encoders.invalid.implausible_speed"] == 1
+    e3 = est.end_of_step(3 * T_NS)
+    assert e3 is not None and e3.velocity[1] == pytest.approx(v, abs=1e-12)  # held
+    e4 = est.update(enc(4, (84,) * 4))  # type: ignore[arg-type]
+    assert e4 is not None and e4.velocity[1] == pytest.approx(v, abs=1e-12)
+    assert e4.pose[1] == pytest.approx(y2 + 2 * v * 0.01, abs=1e-12)  # on the wheels again
+    with pytest.raises(SensorConfigError, match="max_wheel_speed: expected a finite number"):
+        OdometryEstimator(PAPER, {"max_wheel_speed": 0})
 
 
 # ---------------------------------------------------------------------------- trials

@@ -75,8 +75,11 @@ class OdometryConfig:
     heading: str = "gyro"
     initial_pose: tuple[float, float, float] | None = None  # [m, m, rad]; None: P_d(0)
     counts_per_rev: int | None = None  # [counts/rev]; None: the trial's encoder model's
+    #: [rad/s] a wheel faster than this is a counter glitch: the sample is invalid (as the
+    #: EKF's odom.max_wheel_speed; 1e308 rad/s made the pose NaN/inf for good)
+    max_wheel_speed: float = 200.0
 
-    KEYS = ("type", "heading", "initial_pose", "counts_per_rev")
+    KEYS = ("type", "heading", "initial_pose", "counts_per_rev", "max_wheel_speed")
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any] | None,
@@ -104,9 +107,14 @@ class OdometryConfig:
         if cpr is not None and (isinstance(cpr, bool) or not isinstance(cpr, int) or cpr < 1):
             errs.append(f"{where}.counts_per_rev: expected an integer >= 1 (counts per wheel "
                         f"revolution) or null, got {cpr!r}")
+        mws = m.get("max_wheel_speed", cls.max_wheel_speed)
+        if isinstance(mws, bool) or not isinstance(mws, (int, float)) or not (
+                math.isfinite(mws) and mws > 0):
+            errs.append(f"{where}.max_wheel_speed: expected a finite number > 0 [rad/s], got "
+                        f"{mws!r}")
         if errs:
             raise SensorConfigError(errs)
-        return cls(str(heading), pose, cpr)
+        return cls(str(heading), pose, cpr, float(mws))
 
 
 
@@ -262,6 +270,9 @@ class OdometryEstimator:
         if c is not None and prev is not None and t > self._t_c:
             f = self._q / ((t - self._t_c) * 1e-9)  # count difference -> mean speed [rad/s]
             w = [(c[i] - prev[i]) * f for i in range(4)]
+        if max(map(abs, w)) > self.cfg.max_wheel_speed:  # a glitch: as a lost sample (the
+            return self._bad("encoders", "implausible_speed")  # velocity held; the counts
+            # of the next good sample catch up from the last good baseline)
         self._counts = c  # without counts: no baseline for the next sample
         self._enc_t = t
         r4 = self.robot.R / 4.0
