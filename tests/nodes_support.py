@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
@@ -18,6 +19,9 @@ from pathlib import Path
 
 import zenoh
 
+from mwomr_hil.msgs import keys
+from mwomr_hil.msgs.codec import decode
+from mwomr_hil.msgs.types import Log, NodeStatus
 from mwomr_hil.nodes.runtime import ZenohOptions, free_tcp_port
 
 _counter = itertools.count()
@@ -167,3 +171,48 @@ def sigint_on_exit(p: subprocess.Popen[bytes]) -> Iterator[None]:
     finally:
         if p.poll() is None:
             p.send_signal(signal.SIGINT)
+
+
+class Watcher:
+    """A test-side session collecting every status and log message of one robot, and which
+    nodes are alive (their liveliness tokens); subclasses add their keys to ``_subs``."""
+
+    def __init__(self, session: zenoh.Session, robot: str) -> None:
+        self.k = keys.Keys(robot)
+        self.status: list[NodeStatus] = []
+        self.logs: list[Log] = []
+        self.alive: set[str] = set()
+        self._lock = threading.Lock()
+        self._subs = [
+            session.declare_subscriber(self.k.key("status/*"), self._on_status),
+            session.declare_subscriber(self.k.key(keys.LOG), self._on_log),
+            session.liveliness().declare_subscriber(self.k.alive_all, self._on_alive,
+                                                    history=True),
+        ]
+
+    def _on_status(self, s: zenoh.Sample) -> None:
+        with self._lock:
+            self.status.append(decode(NodeStatus, s.payload.to_bytes()))
+
+    def _on_log(self, s: zenoh.Sample) -> None:
+        with self._lock:
+            self.logs.append(decode(Log, s.payload.to_bytes()))
+
+    def _on_alive(self, s: zenoh.Sample) -> None:
+        name = str(s.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            (self.alive.add if s.kind == zenoh.SampleKind.PUT else self.alive.discard)(name)
+
+    def last(self, node: str | None = None) -> NodeStatus | None:
+        """The latest status of ``node`` (None: of any node)."""
+        with self._lock:
+            mine = [s for s in self.status if node is None or s.node == node]
+        return mine[-1] if mine else None
+
+    def state(self, node: str | None = None) -> str:
+        st = self.last(node)
+        return st.state if st is not None else ""
+
+    def is_alive(self, node: str) -> bool:
+        with self._lock:
+            return node in self.alive

@@ -462,13 +462,21 @@ def test_command_ahead_of_its_sample_is_held_until_the_sample_arrives() -> None:
     assert b.error_counts().get("held_timeout", 0) == 0
 
 
-def test_held_command_goes_out_after_hold_s_and_with_a_newer_command() -> None:
-    now = [0]
+def _held_bridge(now: list[int] | None = None) -> tuple[_Sink, Bridge]:
+    """A bridge with MCU stamps (epoch 0) and hold_s = 20 ms, on the clock ``now[0]`` [ns]
+    (None: the real one), which has received sample 4 (at 40 ms)."""
     sink = _Sink()
+    clock = {} if now is None else {"mono_ns": lambda: now[0]}
     b = Bridge(sink, load_profile("paper_robot"),  # type: ignore[arg-type]
-               BridgeConfig(stamp_mode="mcu", epoch_ns=0, hold_s=0.02), mono_ns=lambda: now[0])
+               BridgeConfig(stamp_mode="mcu", epoch_ns=0, hold_s=0.02), **clock)
     for f in _sample_frames(sink.protocol, 4, 40_000, [0] * 4, [0.0] * 4):
         b.handle_frame(f)
+    return sink, b
+
+
+def test_held_command_goes_out_after_hold_s_and_with_a_newer_command() -> None:
+    now = [0]
+    sink, b = _held_bridge(now)
     b.command([1.0, 0, 0, 0], stamp_ns=90_000_000)  # a sample that never comes
     now[0] = 19_000_000
     b.maintain()
@@ -492,11 +500,7 @@ def test_a_held_command_sent_at_hold_s_goes_again_when_its_sample_comes() -> Non
     # ("no command answering sample k", held_timeout 1: a helper's report); now it is sent
     # again with the sample's counter when the sample arrives
     now = [0]
-    sink = _Sink()
-    b = Bridge(sink, load_profile("paper_robot"),  # type: ignore[arg-type]
-               BridgeConfig(stamp_mode="mcu", epoch_ns=0, hold_s=0.02), mono_ns=lambda: now[0])
-    for f in _sample_frames(sink.protocol, 4, 40_000, [0] * 4, [0.0] * 4):
-        b.handle_frame(f)
+    sink, b = _held_bridge(now)
     b.command([2.0, 0, 0, 0], stamp_ns=50_000_000)  # answers sample 5, not received yet
     now[0] = 20_000_000
     b.maintain()
@@ -631,12 +635,8 @@ def test_sample_arriving_between_the_check_and_the_hold_releases_the_command() -
 def test_refused_command_drops_a_held_one() -> None:
     # a held command (its sample not in yet) followed by a refused one (non-finite): the zero
     # goes out, and the held command must not drive the motors afterwards
-    sink = _Sink()
+    sink, b = _held_bridge()
     proto = sink.protocol
-    b = Bridge(sink, load_profile("paper_robot"),  # type: ignore[arg-type]
-               BridgeConfig(stamp_mode="mcu", epoch_ns=0))
-    for f in _sample_frames(proto, 4, 40_000, [0] * 4, [0.0] * 4):
-        b.handle_frame(f)
     b.command([2.0, 0, 0, 0], stamp_ns=50_000_000)  # held for sample 5
     assert b.command([math.nan, 0, 0, 0], stamp_ns=50_000_000) is False
     b.handle_frame(_sample_frames(proto, 5, 50_000, [0] * 4, [0.0] * 4)[0])
@@ -763,12 +763,8 @@ def test_bridge_epoch_forgets_the_old_trials_samples_only_for_mcu_stamps() -> No
     """Bridge.set_epoch: a new epoch in stamp_mode "mcu" drops the last sample, the stamp ->
     counter map and a command still held for an old sample; the same epoch again or host
     stamps keep them."""
-    sink = _Sink()
+    sink, b = _held_bridge()
     proto = sink.protocol
-    b = Bridge(sink, load_profile("paper_robot"),  # type: ignore[arg-type]
-               BridgeConfig(stamp_mode="mcu", epoch_ns=0))
-    for f in _sample_frames(proto, 4, 40_000, [0] * 4, [0.0] * 4):
-        b.handle_frame(f)
     b.command([1.0, 0, 0, 0], stamp_ns=50_000_000)  # held for sample 5
     b.set_epoch(0)  # the same epoch (a repeated 'prepare'): nothing forgotten
     assert b._held is not None and b._sample is not None

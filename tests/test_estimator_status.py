@@ -8,18 +8,16 @@ controller's liveliness tokens."""
 
 from __future__ import annotations
 
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
 
 from mwomr_hil.model.kinematics import wheel_to_global
 
 from mwomr_hil.msgs import keys
-from mwomr_hil.msgs.codec import decode, encode, ns_to_time
+from mwomr_hil.msgs.codec import encode, ns_to_time
 from mwomr_hil.msgs.types import (Imu, LaserScan, NodeStatus, PoseInFrame, TrialControl,
                                   WheelEncoders)
 from mwomr_hil.nodes.convert import BASE, WORLD, pose3
@@ -28,7 +26,7 @@ from mwomr_hil.nodes.placeholder import (ImuSample, PassThroughEstimator, PoseSa
                                          WheelSpeedSample)
 from mwomr_hil.nodes.trials import load_trials, trial_digest
 
-from nodes_support import Procs, endpoint, isolated, log_of, robot_id, wait_until, \
+from nodes_support import Procs, Watcher, endpoint, isolated, log_of, robot_id, wait_until, \
     write_experiment
 
 EPOCH = 1_000_000_000_000  # [ns] the trial's epoch (any: the stamps below are relative to it)
@@ -86,35 +84,6 @@ CASES = {
 }
 
 
-class Statuses:
-    def __init__(self, session: zenoh.Session, robot: str) -> None:
-        self.k = keys.Keys(robot)
-        self.status: list[NodeStatus] = []
-        self.alive: set[str] = set()
-        self._lock = threading.Lock()
-        self._subs = [
-            session.declare_subscriber(self.k.key(keys.status("estimator")), self._on_status),
-            session.liveliness().declare_subscriber(self.k.alive_all, self._on_alive,
-                                                    history=True)]
-
-    def _on_status(self, s: zenoh.Sample) -> None:
-        with self._lock:
-            self.status.append(decode(NodeStatus, s.payload.to_bytes()))
-
-    def _on_alive(self, s: zenoh.Sample) -> None:
-        name = str(s.key_expr).rsplit("/", 1)[-1]
-        with self._lock:
-            (self.alive.add if s.kind == zenoh.SampleKind.PUT else self.alive.discard)(name)
-
-    def last(self) -> NodeStatus | None:
-        with self._lock:
-            return self.status[-1] if self.status else None
-
-    def state(self) -> str:
-        st = self.last()
-        return st.state if st is not None else ""
-
-
 def algo(st: NodeStatus | None) -> dict[str, int]:
     """The algorithm's counters of a status, without the prefix."""
     if st is None:
@@ -137,7 +106,7 @@ def test_estimator_status_counts_what_its_algorithm_dropped(tmp_path: Path, proc
     p = procs.start_node("estimator", cfg, isolated(connect=(ep,)))
     with isolated(listen=ep).open() as s:
         k = keys.Keys(robot)
-        w = Statuses(s, robot)
+        w = Watcher(s, robot)  # status/*: only the estimator node runs here
         tokens = [s.liveliness().declare_token(k.key(keys.alive(n)))
                   for n in ("twin", "controller")]
         pubs = {sfx: s.declare_publisher(k.key(sfx)) for sfx in {m[0] for m in messages}}

@@ -29,53 +29,14 @@ from mwomr_hil.nodes.runtime import (OWNER_FILE, UNIX_PATH_MAX, Node, NodeError,
                                      unix_socket_dir)
 from mwomr_hil.nodes.trials import load_trials, trial_digest
 
-from nodes_support import (Procs, endpoint, fifo_allowed, isolated, linked_sessions, log_of,
-                           robot_id, wait_until, write_experiment)
+from nodes_support import (Procs, Watcher, endpoint, fifo_allowed, isolated, linked_sessions,
+                           log_of, robot_id, wait_until, write_experiment)
 
 GARBAGE = [
     b"not json at all",  # not JSON
     b'{"timestamp":{"sec":1,"nsec":2},"seq":0,"u":[1,2,3,4],"bogus":1}',  # unknown field
     b'{"timestamp":{"sec":1,"nsec":2},"seq":0,"u":[1,2,3]}',  # wrong length
 ]
-
-
-class Watcher:
-    """A test-side session collecting every status and log message of one robot."""
-
-    def __init__(self, session: zenoh.Session, robot: str) -> None:
-        self.k = keys.Keys(robot)
-        self.status: list[NodeStatus] = []
-        self.logs: list[Log] = []
-        self.alive: set[str] = set()
-        self._lock = threading.Lock()
-        self._subs = [
-            session.declare_subscriber(self.k.key("status/*"), self._on_status),
-            session.declare_subscriber(self.k.key(keys.LOG), self._on_log),
-            session.liveliness().declare_subscriber(self.k.alive_all, self._on_alive,
-                                                    history=True),
-        ]
-
-    def _on_status(self, s: zenoh.Sample) -> None:
-        with self._lock:
-            self.status.append(decode(NodeStatus, s.payload.to_bytes()))
-
-    def _on_log(self, s: zenoh.Sample) -> None:
-        with self._lock:
-            self.logs.append(decode(Log, s.payload.to_bytes()))
-
-    def _on_alive(self, s: zenoh.Sample) -> None:
-        name = str(s.key_expr).rsplit("/", 1)[-1]
-        with self._lock:
-            (self.alive.add if s.kind == zenoh.SampleKind.PUT else self.alive.discard)(name)
-
-    def last(self, node: str) -> NodeStatus | None:
-        with self._lock:
-            mine = [s for s in self.status if s.node == node]
-        return mine[-1] if mine else None
-
-    def is_alive(self, node: str) -> bool:
-        with self._lock:
-            return node in self.alive
 
 
 @contextlib.contextmanager

@@ -8,9 +8,10 @@ and one command per ``clock``."""
 
 from __future__ import annotations
 
-import threading
+import contextlib
+import subprocess
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import zenoh
@@ -21,7 +22,7 @@ from mwomr_hil.msgs.types import (AppliedCommand, Clock, Log, NodeStatus, TrialC
                                   WheelCommand)
 from mwomr_hil.nodes.trials import load_trials, trial_digest
 
-from nodes_support import Procs, endpoint, isolated, log_of, robot_id, wait_until, \
+from nodes_support import Procs, Watcher, endpoint, isolated, log_of, robot_id, wait_until, \
     write_experiment
 
 U = [0.2, -0.2, 0.2, -0.2]  # [V] the regular commands (well inside u_max = 7 V)
@@ -35,7 +36,7 @@ def future_payload(seq: int) -> bytes:
             % seq)
 
 
-class Driver:
+class Driver(Watcher):
     """The test's session: the twin's peers (liveliness tokens of the estimator and the
     controller), the manager's ``trial/control``, and a controller stand-in that answers every
     ``clock`` with what ``answer(step, stamp_ns)`` returns (payloads for ``cmd/wheels``).
@@ -43,35 +44,19 @@ class Driver:
 
     def __init__(self, session: zenoh.Session, robot: str,
                  answer: Callable[[int, int], list[bytes]]) -> None:
-        self.k = keys.Keys(robot)
+        super().__init__(session, robot)  # status (only the twin runs), log, liveliness
         self.session = session
         self.answer = answer
-        self.status: list[NodeStatus] = []
-        self.logs: list[Log] = []
         self.applied: list[AppliedCommand] = []
-        self.alive: set[str] = set()
-        self._lock = threading.Lock()
         self._seq = 0
         self._cmd = session.declare_publisher(self.k.key(keys.CMD))
         self._ctl = session.declare_publisher(self.k.key(keys.TRIAL_CONTROL))
         self._tokens = [session.liveliness().declare_token(self.k.key(keys.alive(n)))
                         for n in ("estimator", "controller")]
-        self._subs = [
-            session.declare_subscriber(self.k.key(keys.status("twin")), self._on_status),
-            session.declare_subscriber(self.k.key(keys.LOG), self._on_log),
+        self._subs += [
             session.declare_subscriber(self.k.key(keys.APPLIED), self._on_applied),
             session.declare_subscriber(self.k.key(keys.CLOCK), self._on_clock),
-            session.liveliness().declare_subscriber(self.k.alive_all, self._on_alive,
-                                                    history=True),
         ]
-
-    def _on_status(self, s: zenoh.Sample) -> None:
-        with self._lock:
-            self.status.append(decode(NodeStatus, s.payload.to_bytes()))
-
-    def _on_log(self, s: zenoh.Sample) -> None:
-        with self._lock:
-            self.logs.append(decode(Log, s.payload.to_bytes()))
 
     def _on_applied(self, s: zenoh.Sample) -> None:
         with self._lock:
@@ -81,19 +66,6 @@ class Driver:
         c = decode(Clock, s.payload.to_bytes())
         for payload in self.answer(c.step, time_to_ns(c.timestamp)):
             self._cmd.put(payload)
-
-    def _on_alive(self, s: zenoh.Sample) -> None:
-        name = str(s.key_expr).rsplit("/", 1)[-1]
-        with self._lock:
-            (self.alive.add if s.kind == zenoh.SampleKind.PUT else self.alive.discard)(name)
-
-    def last(self) -> NodeStatus | None:
-        with self._lock:
-            return self.status[-1] if self.status else None
-
-    def state(self) -> str:
-        st = self.last()
-        return st.state if st is not None else ""
 
     def put_command(self, payload: bytes) -> None:
         self._cmd.put(payload)
@@ -133,6 +105,20 @@ class Driver:
     def close(self) -> None:
         for x in (*self._subs, *self._tokens, self._cmd, self._ctl):
             x.undeclare()
+
+
+@contextlib.contextmanager
+def driving(ep: str, robot: str, answer: Callable[[int, int], list[bytes]],
+            p: subprocess.Popen[bytes]) -> Iterator[Driver]:
+    """A :class:`Driver` on a session listening on ``ep``, once the twin process ``p`` is
+    alive (its token seen, or it exited); closed at the end, even on failure."""
+    with isolated(listen=ep).open() as s:
+        d = Driver(s, robot, answer)
+        try:
+            wait_until(lambda: "twin" in d.alive or p.poll() is not None, 30, "the twin's token")
+            yield d
+        finally:
+            d.close()
 
 
 def command(stamp_ns: int, seq: int) -> bytes:
@@ -185,40 +171,35 @@ def test_realtime_future_stamped_command_is_dropped_counted_and_keeps_the_held_o
             return [command(stamp, step), command(stamp - 5 * period, 1200)]
         return [command(stamp, step)]
 
-    with isolated(listen=ep).open() as s:
-        d = Driver(s, robot, answer)
-        try:
-            wait_until(lambda: "twin" in d.alive or p.poll() is not None, 30, "the twin's token")
-            end = d.run_trial(trial, time.time_ns() + 500_000_000, 30)
-        finally:
-            d.close()
-        assert end.state == "done", (end, log_of(p))
-        final = d.last()
-        assert final is not None
-        # at steps 100 and 170; the one stale at step 120 (the regular ones are in order)
-        assert final.counters["cmd_future_stamp"] == 2, final.counters
-        assert final.counters["cmd_stale"] == 1, final.counters
-        assert final.msgs_in[keys.CMD] == n + 1  # every command was received (and handled)
-        applied = sorted(d.applied, key=lambda a: a.seq)
-        assert [a.seq for a in applied] == list(range(n))  # every step applied, none zeroed
-        assert not any(a.deadman for a in applied)
-        # the dropped ones were never applied nor held; the held (older) command stayed
-        assert not any(a.cmd_seq in (100, 170, 1200) or a.u == FUTURE_U for a in applied)
-        # after step 100 the commands of later steps were taken again (before the fix,
-        # cmd_seq stayed 100): the held seq never goes back, and the last step carries a
-        # command of the steps just before (within the deadman's 50 periods, as it never
-        # tripped)
-        seqs = [a.cmd_seq for a in applied]
-        assert seqs == sorted(seqs)
-        assert seqs[-1] >= n - 1 - round(DEADMAN_S * 1e9 / period), seqs[-20:]
-        assert any(101 <= c < 170 for c in seqs) and any(c > 170 for c in seqs)
-        warned = warnings_about(d, "cmd_future_stamp")
-        assert len(warned) == 1, [m.message for m in warned]  # once per trial
-        assert "seq 100 stamped 10000000000000000000 ns" in warned[0].message
-        stale = warnings_about(d, "cmd_stale")
-        assert len(stale) == 1 and "seq 1200" in stale[0].message
-        assert "0.05 s older than the held command" in stale[0].message  # 5 periods
-        assert procs.stop(p) == 0, log_of(p)
+    with driving(ep, robot, answer, p) as d:
+        end = d.run_trial(trial, time.time_ns() + 500_000_000, 30)
+    assert end.state == "done", (end, log_of(p))
+    final = d.last()
+    assert final is not None
+    # at steps 100 and 170; the one stale at step 120 (the regular ones are in order)
+    assert final.counters["cmd_future_stamp"] == 2, final.counters
+    assert final.counters["cmd_stale"] == 1, final.counters
+    assert final.msgs_in[keys.CMD] == n + 1  # every command was received (and handled)
+    applied = sorted(d.applied, key=lambda a: a.seq)
+    assert [a.seq for a in applied] == list(range(n))  # every step applied, none zeroed
+    assert not any(a.deadman for a in applied)
+    # the dropped ones were never applied nor held; the held (older) command stayed
+    assert not any(a.cmd_seq in (100, 170, 1200) or a.u == FUTURE_U for a in applied)
+    # after step 100 the commands of later steps were taken again (before the fix,
+    # cmd_seq stayed 100): the held seq never goes back, and the last step carries a
+    # command of the steps just before (within the deadman's 50 periods, as it never
+    # tripped)
+    seqs = [a.cmd_seq for a in applied]
+    assert seqs == sorted(seqs)
+    assert seqs[-1] >= n - 1 - round(DEADMAN_S * 1e9 / period), seqs[-20:]
+    assert any(101 <= c < 170 for c in seqs) and any(c > 170 for c in seqs)
+    warned = warnings_about(d, "cmd_future_stamp")
+    assert len(warned) == 1, [m.message for m in warned]  # once per trial
+    assert "seq 100 stamped 10000000000000000000 ns" in warned[0].message
+    stale = warnings_about(d, "cmd_stale")
+    assert len(stale) == 1 and "seq 1200" in stale[0].message
+    assert "0.05 s older than the held command" in stale[0].message  # 5 periods
+    assert procs.stop(p) == 0, log_of(p)
 
 
 def test_realtime_command_before_the_first_step_is_dropped(tmp_path: Path,
@@ -272,27 +253,22 @@ def test_lockstep_command_for_another_step_is_dropped_and_counted(tmp_path: Path
                     command(stamp, step)]
         return [command(stamp, step)]
 
-    with isolated(listen=ep).open() as s:
-        d = Driver(s, robot, answer)
-        try:
-            wait_until(lambda: "twin" in d.alive or p.poll() is not None, 30, "the twin's token")
-            for run in (1, 2):  # the same trial twice: the counts go on, the log again once
-                with d._lock:
-                    d.applied.clear()
-                end = d.run_trial(trial, time.time_ns(), 60)
-                assert end.state == "done", (end, log_of(p))
-                final = d.last()
-                assert final is not None
-                assert final.counters["cmd_future_stamp"] == run, final.counters
-                assert final.counters["cmd_stale"] == run, final.counters
-                applied = sorted(d.applied, key=lambda a: a.seq)
-                # step k applied the command of step k, exactly (lockstep): the others never
-                assert [a.cmd_seq for a in applied] == list(range(n))
-                assert len(warnings_about(d, "cmd_future_stamp")) == run
-                assert len(warnings_about(d, "cmd_stale")) == run
-        finally:
-            d.close()
-        assert procs.stop(p) == 0, log_of(p)
+    with driving(ep, robot, answer, p) as d:
+        for run in (1, 2):  # the same trial twice: the counts go on, the log again once
+            with d._lock:
+                d.applied.clear()
+            end = d.run_trial(trial, time.time_ns(), 60)
+            assert end.state == "done", (end, log_of(p))
+            final = d.last()
+            assert final is not None
+            assert final.counters["cmd_future_stamp"] == run, final.counters
+            assert final.counters["cmd_stale"] == run, final.counters
+            applied = sorted(d.applied, key=lambda a: a.seq)
+            # step k applied the command of step k, exactly (lockstep): the others never
+            assert [a.cmd_seq for a in applied] == list(range(n))
+            assert len(warnings_about(d, "cmd_future_stamp")) == run
+            assert len(warnings_about(d, "cmd_stale")) == run
+    assert procs.stop(p) == 0, log_of(p)
 
 
 def test_realtime_deadman_names_the_commands_it_dropped(tmp_path: Path, procs: Procs) -> None:
@@ -305,29 +281,24 @@ def test_realtime_deadman_names_the_commands_it_dropped(tmp_path: Path, procs: P
     def answer(step: int, stamp: int) -> list[bytes]:
         return [command(stamp + (period if step >= 30 else 0), step)]
 
-    with isolated(listen=ep).open() as s:
-        d = Driver(s, robot, answer)
-        try:
-            wait_until(lambda: "twin" in d.alive or p.poll() is not None, 30, "the twin's token")
-            end = d.run_trial(trial, time.time_ns() + 500_000_000, 30)
-        finally:
-            d.close()
-        assert end.state == "faulted", (end, log_of(p))
-        assert "deadman: last command (seq 29) arrived" in end.reason, end.reason
-        m = end.reason.split("; ")[1]
-        assert "stamped after the latest step published" in m, end.reason
-        dropped = int(m.split(" dropped since the last command taken: ")[0])
-        assert f"{dropped} stamped after" in m and "0 older than the held command" in m, \
-            end.reason
-        # one answer per step published: steps 30 up to the step that tripped, whose own
-        # answer comes after the fault (the step holds the dispatch lock), so at most
-        # trip - 30 were dropped
-        trip = round(float(end.reason.rsplit("motors zeroed at t = ", 1)[1].split(" s")[0])
-                     * 1e9 / period)
-        assert 1 <= dropped <= trip - 30, end.reason
-        final = d.last()
-        assert final is not None and final.counters["cmd_future_stamp"] == dropped, final
-        assert procs.stop(p) == 0, log_of(p)
+    with driving(ep, robot, answer, p) as d:
+        end = d.run_trial(trial, time.time_ns() + 500_000_000, 30)
+    assert end.state == "faulted", (end, log_of(p))
+    assert "deadman: last command (seq 29) arrived" in end.reason, end.reason
+    m = end.reason.split("; ")[1]
+    assert "stamped after the latest step published" in m, end.reason
+    dropped = int(m.split(" dropped since the last command taken: ")[0])
+    assert f"{dropped} stamped after" in m and "0 older than the held command" in m, \
+        end.reason
+    # one answer per step published: steps 30 up to the step that tripped, whose own
+    # answer comes after the fault (the step holds the dispatch lock), so at most
+    # trip - 30 were dropped
+    trip = round(float(end.reason.rsplit("motors zeroed at t = ", 1)[1].split(" s")[0])
+                 * 1e9 / period)
+    assert 1 <= dropped <= trip - 30, end.reason
+    final = d.last()
+    assert final is not None and final.counters["cmd_future_stamp"] == dropped, final
+    assert procs.stop(p) == 0, log_of(p)
 
 
 def test_lockstep_timeout_names_the_commands_it_dropped(tmp_path: Path, procs: Procs) -> None:
@@ -340,19 +311,14 @@ def test_lockstep_timeout_names_the_commands_it_dropped(tmp_path: Path, procs: P
     def answer(step: int, stamp: int) -> list[bytes]:
         return [command(stamp + (period if step == 20 else 0), step)]
 
-    with isolated(listen=ep).open() as s:
-        d = Driver(s, robot, answer)
-        try:
-            wait_until(lambda: "twin" in d.alive or p.poll() is not None, 30, "the twin's token")
-            end = d.run_trial(trial, time.time_ns(), 30)
-        finally:
-            d.close()
-        assert end.state == "faulted", (end, log_of(p))
-        assert end.reason.startswith("lockstep: no cmd/wheels stamped for step 20 "), end.reason
-        assert end.reason.endswith(
-            "(timeouts.lockstep_s); 1 dropped since the last command taken: 1 stamped after "
-            "the latest step published (cmd_future_stamp), 0 older than the awaited step "
-            "(cmd_stale)"), end.reason
-        applied = sorted(d.applied, key=lambda a: a.seq)
-        assert [a.cmd_seq for a in applied] == list(range(20))  # steps 0-19, then it waited
-        assert procs.stop(p) == 0, log_of(p)
+    with driving(ep, robot, answer, p) as d:
+        end = d.run_trial(trial, time.time_ns(), 30)
+    assert end.state == "faulted", (end, log_of(p))
+    assert end.reason.startswith("lockstep: no cmd/wheels stamped for step 20 "), end.reason
+    assert end.reason.endswith(
+        "(timeouts.lockstep_s); 1 dropped since the last command taken: 1 stamped after "
+        "the latest step published (cmd_future_stamp), 0 older than the awaited step "
+        "(cmd_stale)"), end.reason
+    applied = sorted(d.applied, key=lambda a: a.seq)
+    assert [a.cmd_seq for a in applied] == list(range(20))  # steps 0-19, then it waited
+    assert procs.stop(p) == 0, log_of(p)
