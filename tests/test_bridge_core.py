@@ -521,6 +521,22 @@ def test_a_held_command_sent_at_hold_s_goes_again_when_its_sample_comes() -> Non
     assert len(sink.commands()) == n and b.counters["held_resent"] == 1
 
 
+def test_a_command_sent_at_hold_s_is_not_sent_again_after_the_deadman() -> None:
+    # sent at hold_s (20 ms) with the last counter; the deadman (80 ms) zeroes the motors;
+    # its sample comes after that: sending it again would drive the zeroed motors (a review)
+    now = [0]
+    sink, b = _held_bridge(now)
+    b.command([2.0, 0, 0, 0], stamp_ns=50_000_000)
+    now[0] = 20_000_000
+    b.maintain()
+    now[0] = 101_000_000
+    b.maintain()
+    assert b.deadman_active and sink.commands()[-1]["Enable"] == 0
+    n = len(sink.commands())
+    b.handle_frame(_sample_frames(sink.protocol, 5, 50_000, [0] * 4, [0.0] * 4)[0])
+    assert len(sink.commands()) == n and b.counters["held_resent"] == 0
+
+
 def test_unknown_mcu_state_is_named_and_counted_and_a_failing_frame_keeps_the_loop() -> None:
     sink = _Sink()
     proto = sink.protocol

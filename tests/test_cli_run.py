@@ -120,6 +120,8 @@ def test_duration_leaves_out_what_starts_after_the_new_end(tmp_path: Path) -> No
     rep = json.loads((tmp_path / "o" / "report.json").read_text())
     assert not any(w.startswith("fault1") for w in rep["trials"][0]["windows"]), rep
     assert any("left out of this run" in w for w in rep["warnings"])
+    md = (tmp_path / "o" / "report.md").read_text()
+    assert "(starts after the end of this run: never acts)" in md
     p = cli("run", str(exp), "--out", str(tmp_path / "o2"), "--inprocess", "--duration", "1")
     assert p.returncode == 2, p.stderr
     assert "pass.after_s: after_s (1 s) must be before the end of the trial (duration_s = 1)" \

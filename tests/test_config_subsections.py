@@ -353,6 +353,22 @@ def test_absurdly_deep_nesting_is_a_config_error_not_a_traceback(depth: int) -> 
                                "few levels at most"]
 
 
+def test_a_self_intersecting_polygon_is_not_taken_for_a_degenerate_one() -> None:
+    # a bow-tie's signed (shoelace) area is 0, yet its edges are a real obstacle (a review)
+    exp = parse_experiment(HEAD + "plant: {sensors: {map: {obstacles: [{type: polygon, "
+                           "points: [[0, 0], [1, 1], [1, 0], [0, 1]]}]}}}\n", "x.yaml")
+    assert exp.trials
+
+
+def test_a_number_where_a_name_goes_says_to_quote_it() -> None:
+    # 6e3 is a number in YAML 1.2 (mwomr_hil.yaml12), so `name: 6e3` is one too
+    text = HEAD.replace("name: t", "name: 6e3")
+    with pytest.raises(ConfigError) as ei:
+        parse_experiment(text, "x.yaml")
+    assert "name: expected a string, got a number ('6e3') (to use it as a name, quote it: " \
+           "'6e3')" in ei.value.errors[0], ei.value.errors
+
+
 @pytest.mark.parametrize("points", [[[0, 0], [0, 0], [0, 0]], [[0, 0], [1, 1], [2, 2]]])
 def test_a_polygon_without_area_is_refused(points: list) -> None:
     # before: accepted, and the walls of a room that encloses nothing were ray-cast

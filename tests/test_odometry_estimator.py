@@ -235,8 +235,9 @@ def test_an_implausible_wheel_speed_is_invalid_not_integrated() -> None:
     e4 = est.update(enc(4, (84,) * 4))  # type: ignore[arg-type]
     assert e4 is not None and e4.velocity[1] == pytest.approx(v, abs=1e-12)
     assert e4.pose[1] == pytest.approx(y2 + 2 * v * 0.01, abs=1e-12)  # on the wheels again
-    with pytest.raises(SensorConfigError, match="max_wheel_speed: expected a finite number"):
-        OdometryEstimator(PAPER, {"max_wheel_speed": 0})
+    for bad in (0, 10**400, "fast"):  # 10**400: an OverflowError traceback (a review)
+        with pytest.raises(SensorConfigError, match="max_wheel_speed: expected a finite nu"):
+            OdometryEstimator(PAPER, {"max_wheel_speed": bad})
 
 
 # ---------------------------------------------------------------------------- trials

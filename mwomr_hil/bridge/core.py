@@ -473,7 +473,8 @@ class Bridge:
                 self._release_held("matched" if held[1] == stamp else "unmatched")
             late, self._late = self._late, (self._late if self._late is not None
                                             and self._late[1] > stamp else None)
-            if late is not None and late[1] == stamp:  # its sample came after hold_s:
+            if late is not None and late[1] == stamp and not self.deadman_active \
+                    and not self.protocol_mismatch:  # its sample came after hold_s:
                 self.counters["held_resent"] += 1  # the board (lockstep) waits for this one
                 self._send_channels(self.profile.to_channels(late[0]), enable=True, ref=counter)
         return []
@@ -563,6 +564,7 @@ class Bridge:
                 last = self._last_cmd_ns
                 if not self.deadman_active and now - last >= dm_ns:
                     self.deadman_active = True
+                    self._late = None  # zeroed: an old command must not drive them again
                     self.deadman_at_ns = now
                     self.counters["deadman_trips"] += 1
                     self.last_error = (f"deadman: no command for "

@@ -175,8 +175,6 @@ def _typed(at: str, v: Any, kind: str) -> list[str]:
     return [] if ok else [f"{at}: expected {what}, got {v!r}"]
 
 
-
-
 def _unknown(keys: Any, allowed: Any, at: str) -> list[str]:
     return [f"{at}.{k}: unknown key{_did_you_mean(k, allowed)}; allowed: "
             f"{', '.join(sorted(allowed))}" for k in keys if k not in allowed]

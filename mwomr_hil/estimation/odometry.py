@@ -108,8 +108,11 @@ class OdometryConfig:
             errs.append(f"{where}.counts_per_rev: expected an integer >= 1 (counts per wheel "
                         f"revolution) or null, got {cpr!r}")
         mws = m.get("max_wheel_speed", cls.max_wheel_speed)
-        if isinstance(mws, bool) or not isinstance(mws, (int, float)) or not (
-                math.isfinite(mws) and mws > 0):
+        try:  # an int beyond a float's range overflows: not a number the check can use
+            bad = isinstance(mws, bool) or not (math.isfinite(float(mws)) and mws > 0)
+        except (TypeError, ValueError, OverflowError):
+            bad = True
+        if bad:
             errs.append(f"{where}.max_wheel_speed: expected a finite number > 0 [rad/s], got "
                         f"{mws!r}")
         if errs:

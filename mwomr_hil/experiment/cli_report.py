@@ -82,8 +82,8 @@ def main(args: argparse.Namespace) -> int:
     raw: dict[str, Any] = {}
     nodes = ""
     warnings: list[str] = []
-    seen: dict[Path, str] = {}
-    for path in args.mcaps:
+    seen: dict[Path, int] = {}
+    for i, path in enumerate(args.mcaps):
         if Path(path).is_dir():
             print(f"mwomr-hil report: {path}: is a directory; give the MCAP files in it "
                   f"(e.g. {Path(path) / '*.mcap'})", file=sys.stderr)
@@ -91,10 +91,10 @@ def main(args: argparse.Namespace) -> int:
         if not Path(path).is_file():
             print(f"mwomr-hil report: {path}: no such file", file=sys.stderr)
             return 2
-        same = seen.setdefault(Path(path).resolve(), path)
-        if same is not path:
-            print(f"mwomr-hil report: {path}: given twice (also as {same}); each trial once",
-                  file=sys.stderr)
+        first = seen.setdefault(Path(path).resolve(), i)
+        if first != i:
+            print(f"mwomr-hil report: {path}: given twice (also as {args.mcaps[first]}); each "
+                  "trial once", file=sys.stderr)
             return 2
         try:
             meta, result = read_trial(path)

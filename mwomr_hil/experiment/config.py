@@ -269,6 +269,8 @@ class Str(Schema):
     def _check(self, ctx: _Ctx, node: Node, path: str) -> Any:
         if not (isinstance(node, ScalarNode) and node.tag == _T + "str"):
             hint = f"; choose one of {', '.join(self.choices)}" if self.choices else ""
+            if isinstance(node, ScalarNode) and node.tag in (_T + "int", _T + "float"):
+                hint += f" (to use it as a name, quote it: '{node.value}')"
             ctx.err(node, path, f"expected a string, got {_what(node)}{hint}")
             return INVALID
         v = node.value

@@ -606,7 +606,8 @@ def read_trial(path: str | os.PathLike[str]) -> tuple[dict[str, Any], TrialResul
                                     else "managed")  # files before the key: from the YAML
     meta = {"trial": trial, "experiment": emeta.get("name") or tmeta.get("experiment"),
             "raw": raw, "nodes": nodes,
-            "experiment_warnings": json.loads(emeta.get("warnings_json") or "[]"), "digest": tmeta.get("digest"), "epoch_ns": epoch, "complete": complete,
+            "experiment_warnings": json.loads(emeta.get("warnings_json") or "[]"),
+            "digest": tmeta.get("digest"), "epoch_ns": epoch, "complete": complete,
             "outcome": outcome, "recorder": meta_out.get("recorder"), "counts": counts,
             "dropped": dropped, "attachments": sorted(attachments)}
     return meta, result

@@ -652,8 +652,12 @@ def _config_lines(exp: ExperimentSpec, trials: Sequence[TrialSpec],
     ]
     if pl.faults:
         from ..plant.faults import describe, parse_faults
+        fl = parse_faults(pl.faults)
+        end_ns = round(t0.duration_s * 1e9)
         lines.append("- injected faults (plant.faults; each has a metric window of its name): "
-                     + "; ".join(describe(parse_faults(pl.faults))))
+                     + "; ".join(d + (" (starts after the end of this run: never acts)"
+                                      if f.start_ns >= end_ns else "")
+                                 for f, d in zip(fl, describe(fl))))
         for t, r in zip(trials, results):
             fc = r.meta.get("fault_counters") or {}
             if fc:

@@ -384,11 +384,10 @@ def _shape_points(shape: Any, key: str, errs: list[str],
     if kind == "segment" and np.allclose(arr[0], arr[1]):
         errs.append(f"{key}.points: the segment has zero length")
         return None
-    if kind == "polygon":  # shoelace area: repeated or collinear corners enclose nothing
-        x, y = arr[:, 0], arr[:, 1]
-        area = 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
-        span = float(np.ptp(arr, axis=0).max())
-        if not area > 1e-9 * max(span * span, 1e-12):
+    if kind == "polygon":  # corners all repeated or on one line: the centred corners have
+        # rank < 2 (a self-intersecting bow-tie, whose signed area can be 0, is still 2-D)
+        sv = np.linalg.svd(arr - arr.mean(axis=0), compute_uv=False)
+        if not sv[1] > 1e-9 * max(float(sv[0]), 1e-12):
             errs.append(f"{key}.points: the polygon encloses no area (its corners are repeated "
                         f"or on one line): give >= 3 corners that are not collinear")
             return None
