@@ -99,14 +99,23 @@ def test_realtime_trial_behind_the_bridge_runs_every_step(tmp_path: Path) -> Non
     allows SCHED_FIFO the processes run under it (``--rt-priority 10``): a real-time trial
     skips the steps whose command is late, and with the default scheduling other work on
     the machine made it skip up to 58 of 200 (two busy loops beside it; one seen in a full
-    test run), which is the machine, not the pipeline."""
+    test run), which is the machine, not the pipeline. Even under SCHED_FIFO 1-4 of 200 steps
+    were missing in some hours (old and new code alike; the controller's deadline misses up
+    to 32): so every step must be applied or skipped by the controller's stale-input rule (its
+    ``stale_skipped`` counter), none lost."""
     t = _run(tmp_path, "can", mode="realtime", duration=2.0, slack=True,
              rt_priority=10 if fifo_allowed() else 0)
-    assert t["samples"] == 200
     with open(t["mcap"], "rb") as fh:
-        status = [json.loads(m.data) for _, ch, m in make_reader(fh).iter_messages(
-            topics=["mwomr/mwomr0/status/bridge"])]
-    running = [st for st in status if st["state"] == "running"]
+        status = [(ch.topic, json.loads(m.data)) for _, ch, m in make_reader(fh).iter_messages(
+            topics=["mwomr/mwomr0/status/bridge", "mwomr/mwomr0/status/controller"])]
+    # every step applied, but those whose input the controller skipped by design (queued
+    # more than STALE_PERIODS late: the machine's hiccups, even under SCHED_FIFO on these
+    # shared cores; 1-4 of 200 in a loaded hour): none lost in the pipeline
+    skipped = [st for topic, st in status if topic.endswith("/controller")][-1]["counters"][
+        "stale_skipped"]
+    assert t["samples"] + skipped == 200, (t["samples"], skipped)
+    running = [st for topic, st in status if topic.endswith("/bridge")
+               and st["state"] == "running"]
     assert running and running[-1]["deadline_misses"] == 0  # no deadman trip while running
 
 

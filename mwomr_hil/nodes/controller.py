@@ -75,6 +75,13 @@ class ControllerNode(TrialNode):
         self._last_arrival = 0
         self._realtime = False
         self._min_lag: int | None = None  # [ns] smallest arrival - stamp of the trial
+        #: real time: inputs of the last trial skipped as stale (also in deadline_misses)
+        self.stale_skipped = 0
+
+    def status_counters(self) -> dict[str, int]:
+        """The trial node's, and ``stale_skipped``: the last trial's inputs skipped as more
+        than STALE_PERIODS late (real time; each is a step without a command)."""
+        return {**super().status_counters(), "stale_skipped": self.stale_skipped}
 
     def prepare_trial(self, trial: TrialSpec) -> None:
         from ..control import make_controller
@@ -89,6 +96,7 @@ class ControllerNode(TrialNode):
         self._last_arrival = 0
         self._realtime = trial.mode == "realtime"
         self._min_lag = None
+        self.stale_skipped = 0
 
     def stop_trial(self, reason: str) -> None:
         self.controller = None
@@ -126,6 +134,7 @@ class ControllerNode(TrialNode):
             if gap < self.period_ns // 2 \
                     and lag - self._min_lag > self.STALE_PERIODS * self.period_ns:
                 self.deadline_misses += 1
+                self.stale_skipped += 1
                 self.warn_once("stale", f"real time: skipping queued inputs more than "
                                         f"{self.STALE_PERIODS} control periods late (counted "
                                         "in deadline_misses)")
