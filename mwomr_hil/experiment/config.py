@@ -165,10 +165,6 @@ class _Ctx:
         return self.constructor.construct_object(node, deep=True)
 
 
-def _suggest(word: str, choices: Any) -> str:
-    return did_you_mean(word, choices)
-
-
 class _Invalid:
     def __repr__(self) -> str:
         return "<invalid>"
@@ -275,7 +271,7 @@ class Str(Schema):
             return INVALID
         v = node.value
         if self.choices is not None and v not in self.choices:
-            ctx.err(node, path, f"unknown value {v!r}{_suggest(v, self.choices)}; "
+            ctx.err(node, path, f"unknown value {v!r}{did_you_mean(v, self.choices)}; "
                                 f"choose one of {', '.join(self.choices)}")
             return INVALID
         if self.pattern is not None and not re.fullmatch(self.pattern, v):
@@ -428,7 +424,7 @@ class Map(Schema):
                 allowed = f"; allowed: {', '.join(sorted(self.fields))}" if self.fields else \
                     "; this section takes no keys"
                 extra = f" ({self.also[key]})" if key in self.also else ""
-                ctx.err(knode, sub, f"unknown key{where}{extra}{_suggest(key, self.fields)}"
+                ctx.err(knode, sub, f"unknown key{where}{extra}{did_you_mean(key, self.fields)}"
                                     f"{allowed}")
                 continue
             out[key] = schema.check(ctx, vnode, sub)
