@@ -28,7 +28,8 @@ import pytest
 import zenoh
 
 from mwomr_hil.msgs.codec import decode, encode, ns_to_time
-from mwomr_hil.msgs.types import AppliedCommand, Imu, NodeStatus, WheelCommand, WheelEncoders
+from mwomr_hil.msgs.types import (AppliedCommand, Imu, NodeStatus, TrialControl, WheelCommand,
+                                  WheelEncoders)
 from mwomr_hil.nodes.runtime import free_tcp_port
 
 ZERO_RE = re.compile(r"MCU outputs -> zero \(cause=(\w+)\) wall_ns=(\d+) "
@@ -174,7 +175,26 @@ def test_deadman_zero_reaches_the_emulated_mcu(stack: Stack) -> None:
     assert all(len(e.ticks) == 4 for e in got["enc"])  # type: ignore[arg-type]
     assert any(a.deadman for a in got["applied"]) and any(a.u == [2.0] * 4
                                                          for a in got["applied"])
-    assert got["status"][-1].deadline_misses >= 1  # deadman trips are reported in health
+    # deadman trips are reported in health: every one in deadman_trips; no trial ran here,
+    # so none is a deadline miss (those are the trips while a trial's commands flow)
+    trips = got["status"][-1].counters["deadman_trips"]
+    assert trips >= 1 and got["status"][-1].deadline_misses == 0
+    # the same inside a trial ('start', then commands that stop mid-trial): a deadline miss
+    with stack.session() as s:
+        st: list[NodeStatus] = []
+        sub = s.declare_subscriber("mwomr/mwomr0/status/bridge",
+                                   lambda smp: st.append(decode(NodeStatus,
+                                                                smp.payload.to_bytes())))
+        s.put("mwomr/mwomr0/trial/control", encode(TrialControl(
+            timestamp=ns_to_time(time.time_ns()), seq=0, command="start", trial="t",
+            epoch_ns=0)))
+        time.sleep(0.3)
+        _drive(s, [2.0, 2.0, 2.0, 2.0], 0.5)
+        emu.wait_line(ZERO_RE, 10)
+        time.sleep(1.2)
+        sub.undeclare()
+    assert st[-1].state == "running", st[-1]
+    assert st[-1].counters["deadman_trips"] == trips + 1 and st[-1].deadline_misses == 1
     assert stack.procs[1].stop() == 0  # SIGINT: clean exit
     assert stack.procs[0].stop() == 0
 

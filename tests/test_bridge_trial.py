@@ -164,3 +164,15 @@ def test_two_trials_back_to_back_behind_the_bridge(tmp_path: Path, via: str) -> 
     assert got == [("csmc", 100, None), ("bfanftsmc", 100, None)], \
         (got, p.stdout[-2000:], p.stderr[-2000:])
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    # between the trials the commands stop and the bridge's deadman zeroes the motors, as it
+    # should: not an error, not a deadline miss (it logged an ERROR and counted one at every
+    # trial boundary, which misled a review into blaming it for a fault)
+    with open(out / "bfanftsmc.mcap", "rb") as fh:
+        msgs = [(ch.topic, json.loads(m.data)) for _, ch, m in make_reader(fh).iter_messages(
+            topics=["mwomr/mwomr0/status/bridge", "mwomr/mwomr0/log"])]
+    status = [m for topic, m in msgs if topic.endswith("/status/bridge")]
+    assert status and status[-1]["deadline_misses"] == 0, status[-1]
+    logs = [m for topic, m in msgs if topic.endswith("/log") and m["name"] == "bridge"]
+    deadman = [m for m in logs if "deadman" in m["message"]]
+    assert deadman and all(m["level"] == 2 and "no trial running" in m["message"]
+                           for m in deadman), deadman  # 2: foxglove.Log INFO

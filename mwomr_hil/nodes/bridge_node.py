@@ -82,6 +82,13 @@ class BridgeNode(Node):
         #: why the bus I/O loop ended (None: running); every later trial faults on it
         self._io_failed: str | None = None
         self._deadman_seen = 0
+        #: a trial's commands are flowing (from its first command after 'start' to its last
+        #: step's clock, or 'stop'): a deadman trip then is a fault (deadline_misses, an
+        #: error); between trials, when the commands stop as they should, it is what the
+        #: motors are meant to get (info; every trip is in the deadman_trips counter)
+        self._in_trial = False
+        self._armed = False  # 'start' taken, the trial's first command not yet
+        self._trial_trips = 0
         self._faults_seen: tuple[str, ...] = ()
         #: sample stamp -> wall time its encoder message was published (command latency)
         self._published: dict[int, int] = {}
@@ -171,7 +178,12 @@ class BridgeNode(Node):
         if trips != self._deadman_seen:
             self._deadman_seen = trips
             self._publish_applied(ns_to_time(now_ns()), (0.0, 0.0, 0.0, 0.0), deadman=True)
-            self._post(lambda _: self.log(LOG_ERROR, self.bridge.last_error))
+            if self._in_trial:
+                self._trial_trips += 1
+                self._post(lambda _: self.log(LOG_ERROR, self.bridge.last_error))
+            else:
+                self._post(lambda _: self.log(
+                    LOG_INFO, f"{self.bridge.last_error} (no trial running: as expected)"))
 
     def _clock(self, stamp_ns: int) -> None:
         spec, epoch = self._spec, self.bridge.config.epoch_ns
@@ -183,6 +195,8 @@ class BridgeNode(Node):
             return
         period = spec.control_period_ns
         k = (stamp_ns - epoch) // period
+        if k >= spec.n_steps - 1:  # the trial's last step: its commands end here
+            self._in_trial = self._armed = False
         if k < spec.n_steps:
             self.out[keys.CLOCK].put(Clock(timestamp=ns_to_time(stamp_ns), seq=0, step=int(k),
                                            steps=spec.n_steps, period_ns=period,
@@ -207,6 +221,8 @@ class BridgeNode(Node):
     def on_command(self, msg: WheelCommand, arrival_ns: int) -> None:
         stamp = time_to_ns(msg.timestamp)
         self._last_cmd = (msg.seq, stamp, arrival_ns)
+        if self._armed:  # the trial's first command: from here a deadman trip is a fault
+            self._in_trial, self._armed = True, False
         self.bridge.command(msg.u, stamp_ns=stamp)
         if self.bridge.link_up:  # link down: nothing reached the MCU (counted tx_while_down)
             self._publish_applied(msg.timestamp, self.bridge.last_command)
@@ -231,7 +247,9 @@ class BridgeNode(Node):
             self.trial = msg.trial
             self._spec = self.trials.get(msg.trial)
             self._ready_or_faulted("running")
+            self._armed = self.state == "running"
         elif msg.command == "stop" and msg.trial == self.trial:
+            self._in_trial = self._armed = False
             self._spec = None
             self.set_state("idle")
 
@@ -244,15 +262,18 @@ class BridgeNode(Node):
             self.set_state(state)
 
     def status_counters(self) -> dict[str, int]:
-        """With --can-record: frames recorded, batches published, frames dropped."""
-        return self.can_record.health() if self.can_record is not None else {}
+        """Every deadman trip (``deadman_trips``; those while a trial ran are also the
+        deadline misses), and with --can-record: frames recorded, batches published, frames
+        dropped."""
+        return {"deadman_trips": int(self.bridge.counters["deadman_trips"]),
+                **(self.can_record.health() if self.can_record is not None else {})}
 
     def publish_status(self) -> None:
         b = self.bridge
         with self._err_lock:
             for k, v in b.error_counts().items():
                 self.decode_errors[f"bus:{k}"] = v
-        self.deadline_misses = b.counters["deadman_trips"]
+        self.deadline_misses = self._trial_trips  # deadman trips while a trial ran
         if self.state != "faulted":
             parts = []
             if b.mcu_faults:
