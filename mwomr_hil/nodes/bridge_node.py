@@ -82,11 +82,14 @@ class BridgeNode(Node):
         #: why the bus I/O loop ended (None: running); every later trial faults on it
         self._io_failed: str | None = None
         self._deadman_seen = 0
-        #: a trial's commands are flowing (from its first command after 'start' to its last
-        #: step's clock, or 'stop'): a deadman trip then is a fault (deadline_misses, an
-        #: error); between trials, when the commands stop as they should, it is what the
-        #: motors are meant to get (info; every trip is in the deadman_trips counter)
-        self._in_trial = False
+        #: the span of the last trial's commands (from its first command after 'start' to
+        #: its last step's clock, or 'stop'; monotonic ns on the bridge's clock, end None
+        #: while open): a deadman trip in it is a fault (deadline_misses, an error); between
+        #: trials, when the commands stop as they should, it is what the motors are meant to
+        #: get (info; every trip is in the deadman_trips counter). A trip is judged by its
+        #: own time, not by when the I/O loop notices it (the next trial's first command can
+        #: come in between: a trip between trials was counted so, once in a CI run)
+        self._trial_span: tuple[int, int | None] | None = None
         self._armed = False  # 'start' taken, the trial's first command not yet
         self._trial_trips = 0
         self._faults_seen: tuple[str, ...] = ()
@@ -178,7 +181,9 @@ class BridgeNode(Node):
         if trips != self._deadman_seen:
             self._deadman_seen = trips
             self._publish_applied(ns_to_time(now_ns()), (0.0, 0.0, 0.0, 0.0), deadman=True)
-            if self._in_trial:
+            span, at = self._trial_span, self.bridge.deadman_at_ns
+            if span is not None and at is not None and span[0] <= at and (
+                    span[1] is None or at < span[1]):
                 self._trial_trips += 1
                 self._post(lambda _: self.log(LOG_ERROR, self.bridge.last_error))
             else:
@@ -196,7 +201,7 @@ class BridgeNode(Node):
         period = spec.control_period_ns
         k = (stamp_ns - epoch) // period
         if k >= spec.n_steps - 1:  # the trial's last step: its commands end here
-            self._in_trial = self._armed = False
+            self._end_span()
         if k < spec.n_steps:
             self.out[keys.CLOCK].put(Clock(timestamp=ns_to_time(stamp_ns), seq=0, step=int(k),
                                            steps=spec.n_steps, period_ns=period,
@@ -222,7 +227,7 @@ class BridgeNode(Node):
         stamp = time_to_ns(msg.timestamp)
         self._last_cmd = (msg.seq, stamp, arrival_ns)
         if self._armed:  # the trial's first command: from here a deadman trip is a fault
-            self._in_trial, self._armed = True, False
+            self._trial_span, self._armed = (self.bridge.mono_ns(), None), False
         self.bridge.command(msg.u, stamp_ns=stamp)
         if self.bridge.link_up:  # link down: nothing reached the MCU (counted tx_while_down)
             self._publish_applied(msg.timestamp, self.bridge.last_command)
@@ -249,9 +254,16 @@ class BridgeNode(Node):
             self._ready_or_faulted("running")
             self._armed = self.state == "running"
         elif msg.command == "stop" and msg.trial == self.trial:
-            self._in_trial = self._armed = False
+            self._end_span()
             self._spec = None
             self.set_state("idle")
+
+    def _end_span(self) -> None:
+        """The trial's commands end (its last step, or 'stop'): later trips are not misses."""
+        self._armed = False
+        span = self._trial_span
+        if span is not None and span[1] is None:
+            self._trial_span = (span[0], self.bridge.mono_ns())
 
     def _ready_or_faulted(self, state: str) -> None:
         """``state``, unless the bus I/O has ended: then faulted with why, under the trial's
