@@ -179,7 +179,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     try:  # the file checked with --duration in place of its duration_s (windows, gates, faults)
         exp = load_experiment(args.experiment, duration_s=d)
-        exp = select_trials(exp, args.only, d)
+        exp = select_trials(exp, args.only, None)  # (the load applied --duration)
     except ConfigError as exc:
         print(exc, file=sys.stderr)
         if d is not None:

@@ -958,10 +958,11 @@ def _cross_checks(ctx: _Ctx, doc: Any) -> None:
         start, end = w.get("start_s", 0.0), w.get("end_s")
         if _ok(start) and _ok(end) and end <= start:
             ctx.err_at(p + ".end_s", f"end_s ({_fmt(end)}) must be > start_s ({_fmt(start)})")
-        if _ok(start) and start >= duration and ctx.past_end(
-                f"window {w.get('name')!r}" if _ok(w.get("name")) else p, start):
+        past = _ok(start) and start >= duration
+        if past and ctx.past_end(f"window {w.get('name')!r}" if _ok(w.get("name")) else p,
+                                 start):
             ctx.skip_windows.add(i)
-        elif _ok(start) and start >= duration:
+        elif past:
             ctx.err_at(p + ".start_s" if "start_s" in w else p,
                        f"window starts at {_fmt(start)} s, at or after the end of the trial "
                        f"(duration_s = {_fmt(duration)})")
@@ -998,27 +999,38 @@ def _cross_checks(ctx: _Ctx, doc: Any) -> None:
         seen[tname] = i
 
 
-def _map_warnings(trajectory: Any, plant: PlantSpec, doc: dict[str, Any]) -> list[str]:
-    """Where the reference leaves the room of the lidar model (``plant.sensors.map``) or runs
-    into one of its obstacles (sampled as :func:`_reference_warnings` does). Only where the
+def _reference_samples(trajectory: Any, doc: dict[str, Any]
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(t, P_d, Pdot_d, Pddot_d)`` over the trial for the load-time checks, sampled at the
+    control rate up to 100 Hz (the references are smooth; at most 20000 samples, so a long
+    or 1 kHz trial costs the loader no more); None without a valid duration and rate."""
+    duration = doc.get("duration_s", TrialSpec.duration_s)
+    rate = doc.get("control_rate_hz", TrialSpec.control_rate_hz)
+    if not (_ok(duration) and _ok(rate)):
+        return None
+    t = np.linspace(0.0, duration, int(min(duration * min(rate, 100.0), 20000)) + 1)
+    return (t, *trajectory.sample_many(t))
+
+
+def _map_warnings(trajectory: Any, plant: PlantSpec, doc: dict[str, Any],
+                  samples: tuple[np.ndarray, ...] | None) -> list[str]:
+    """Where the reference (``samples``: :func:`_reference_samples`) leaves the room of the
+    lidar model (``plant.sensors.map``) or runs into one of its obstacles. Only where the
     sensor models run (the EKF and odometry estimators): a simulated scan from outside the
     walls sees none of what the scan fit expects, and a path through an obstacle is one the
     robot cannot drive."""
     from ..estimation.pluggable import estimator_type
     from ..nodes.placeholder import IDEAL_SENSOR_ESTIMATORS
     from ..plant.sensors import RoomMap, SensorConfigError
-    if estimator_type(dict(doc.get("estimator") or {})) in IDEAL_SENSOR_ESTIMATORS:
-        return []
-    duration = doc.get("duration_s", TrialSpec.duration_s)
-    if not _ok(duration):
+    if samples is None or \
+            estimator_type(dict(doc.get("estimator") or {})) in IDEAL_SENSOR_ESTIMATORS:
         return []
     try:
         room = RoomMap.from_config(dict(plant.sensors).get("map"), "plant.sensors.map")
     except SensorConfigError:  # reported by the section's own check
         return []
-    n = int(min(duration * 100.0, 20000)) + 1
-    t = np.linspace(0.0, duration, n)
-    p = trajectory.sample_many(t)[0]
+    t, p = samples[0], samples[1]
+    n = len(t)
     inside, clear = room.free(p[:, 0:2])
     out = []
     x0, y0 = (float(v) for v in np.asarray(trajectory.start_pose(), dtype=float)[0:2])
@@ -1037,27 +1049,21 @@ def _map_warnings(trajectory: Any, plant: PlantSpec, doc: dict[str, Any]) -> lis
     return out
 
 
-def _reference_warnings(trajectory: Any, robot: RobotParams, plant: PlantSpec,
-                        doc: dict[str, Any]) -> list[str]:
-    """What the reference asks of the actuators: the nominal feedforward voltage (Eq. 19
-    inverted, no disturbance: ``u = g+(phi)(Pddot_d - A Pdot_d)``) over the trial, sampled
-    at the control rate up to 100 Hz (the references are smooth; at most 20000 samples, so a
-    long or 1 kHz trial costs the loader no more). Above u_max the reference cannot be
-    followed even without disturbances; above 80 % little is left for the feedback (the
-    start transient is not counted)."""
+def _reference_warnings(robot: RobotParams, u_max: float,
+                        samples: tuple[np.ndarray, ...] | None) -> list[str]:
+    """What the reference (``samples``: :func:`_reference_samples`) asks of the actuators:
+    the nominal feedforward voltage (Eq. 19 inverted, no disturbance: ``u = g+(phi)(Pddot_d -
+    A Pdot_d)``) over the trial. Above ``u_max`` the reference cannot be followed even
+    without disturbances; above 80 % little is left for the feedback (the start transient is
+    not counted)."""
     from ..model.dynamics import feedforward_u
-    duration = doc.get("duration_s", TrialSpec.duration_s)
-    rate = doc.get("control_rate_hz", TrialSpec.control_rate_hz)
-    if not (_ok(duration) and _ok(rate)):
+    if samples is None:
         return []
-    n = int(min(duration * min(rate, 100.0), 20000)) + 1
-    t = np.linspace(0.0, duration, n)
-    p, v, a = trajectory.sample_many(t)
+    t, p, v, a = samples
     u = np.abs(feedforward_u(p[:, 2], v, a, robot))
     if not np.all(np.isfinite(u)):
         return ["trajectory: the reference's feedforward voltage is not finite somewhere: "
                 "check its derivatives"]
-    u_max = float(robot.u_max if plant.u_max is None else plant.u_max)
     k = int(np.argmax(u.max(axis=1)))
     w = int(np.argmax(u[k]))
     peak = float(u[k, w])
@@ -1092,10 +1098,10 @@ def _fault_windows(ctx: _Ctx, plant: PlantSpec, doc: dict[str, Any], taken: set[
     out = []
     for f in faults:
         p = f"plant.faults[{f.index}]"
-        if _ok(duration) and f.start_ns >= duration * 1e9 and ctx.past_end(
-                f"{p} ({f.type}; never acts, no window)", f.start_ns / 1e9):
+        past = _ok(duration) and f.start_ns >= duration * 1e9
+        if past and ctx.past_end(f"{p} ({f.type}; never acts, no window)", f.start_ns / 1e9):
             continue
-        if _ok(duration) and f.start_ns >= duration * 1e9:
+        if past:
             ctx.err_at(p + ".start_s", f"the fault starts at {_fmt(f.start_ns / 1e9)} s, at or "
                                        f"after the end of the trial (duration_s = "
                                        f"{_fmt(duration)})")
@@ -1159,8 +1165,8 @@ def _build(ctx: _Ctx, doc: dict[str, Any], raw: dict[str, Any]) -> ExperimentSpe
     windows = tuple(MetricWindow(w["name"], w.get("start_s", 0.0), w.get("end_s"))
                     for i, w in enumerate(doc.get("windows", []))
                     if i not in ctx.skip_windows) or (MetricWindow("whole"),)
-    windows += _fault_windows(ctx, plant, doc, {w.name for w in windows},
-                              float(robot.u_max if plant.u_max is None else plant.u_max))
+    u_max = float(robot.u_max if plant.u_max is None else plant.u_max)  # the actuator's
+    windows += _fault_windows(ctx, plant, doc, {w.name for w in windows}, u_max)
     g = doc.get("pass")
     gates = None if g is None else Gates(after_s=g.get("after_s", 0.0),
                                          maxe=dict(g.get("maxe", {})),
@@ -1173,8 +1179,9 @@ def _build(ctx: _Ctx, doc: dict[str, Any], raw: dict[str, Any]) -> ExperimentSpe
         pass
     except ValueError as exc:
         ctx.err_at("plant.disturbances" if pl["disturbances"] else "plant", str(exc))
-    all_warnings: list[str] = list(_reference_warnings(trajectory, robot, plant, doc))
-    all_warnings += _map_warnings(trajectory, plant, doc)
+    samples = _reference_samples(trajectory, doc)  # for both checks: sampled once
+    all_warnings: list[str] = _reference_warnings(robot, u_max, samples)
+    all_warnings += _map_warnings(trajectory, plant, doc, samples)
     common = {k: doc[k] for k in ("control_rate_hz", "physics_rate_hz", "duration_s", "mode",
                                   "feedback", "estimator", "timeouts", "robot_id") if k in doc}
     trials = []

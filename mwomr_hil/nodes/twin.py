@@ -101,8 +101,6 @@ class TwinNode(TrialNode):
         self._applied = None
         self._k = 0
         self._await = None
-        self._published_ns = None
-        self._dropped_since = [0, 0]
         # the dropped-command warnings: once per trial, a trial run again included
         self._logged_kinds -= {f"cmd-future:{trial.name}", f"cmd-stale:{trial.name}"}
 
