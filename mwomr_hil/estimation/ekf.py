@@ -54,7 +54,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .sym3 import inv_sym3
+from . import _kernels as kern
 
 __all__ = ["EkfConfig", "Ekf", "Estimate", "UpdateResult", "chi2_quantile", "STATE_NAMES",
            "ODOM_ROWS", "POSE_ROWS"]
@@ -65,7 +65,6 @@ NX = 7
 ODOM_ROWS = ("vx_b", "vy_b", "omega")
 #: rows of a pose fix, by name
 POSE_ROWS = ("x", "y", "theta")
-_I = np.eye(NX)
 
 
 # --------------------------------------------------------------------------------------------
@@ -128,42 +127,6 @@ def chi2_quantile(p: float, dof: int) -> float:
     return 0.5 * (lo + hi)
 
 
-def _inv_spd(S: np.ndarray) -> np.ndarray | None:
-    """Inverse of a small symmetric matrix (adjugate for 1x1..3x3, else numpy); None if
-    singular or not finite."""
-    n = S.shape[0]
-    if n == 3:
-        (a, b, c), (_, e, f), (_, _, i) = S.tolist()
-        m = inv_sym3(a, b, c, e, f, i)
-        return None if m is None else np.array(m)
-    if n == 1:
-        v = float(S[0, 0])
-        return np.array([[1.0 / v]]) if v != 0.0 and math.isfinite(v) else None
-    try:
-        out = np.linalg.inv(S)
-    except np.linalg.LinAlgError:
-        return None
-    return out if np.all(np.isfinite(out)) else None
-
-
-def _inv_small(A: list[list[float]]) -> list[list[float]] | None:
-    """Inverse of a symmetric 1x1..3x3 given as lists (adjugate), in plain floats; None if
-    singular or not finite."""
-    n = len(A)
-    if n == 1:
-        v = A[0][0]
-        return [[1.0 / v]] if v != 0.0 and math.isfinite(v) else None
-    if n == 2:
-        (a, b), (_, d) = A
-        det = a * d - b * b
-        if not (det != 0.0 and math.isfinite(det)):
-            return None
-        r = 1.0 / det
-        return [[d * r, -b * r], [-b * r, a * r]]
-    (a, b, c), (_, e, f), (_, _, i) = A
-    return inv_sym3(a, b, c, e, f, i)
-
-
 def _positive_definite(A: list[list[float]]) -> bool:
     """Sylvester's criterion for a symmetric n x n (n <= 3, else Cholesky)."""
     n = len(A)
@@ -182,16 +145,6 @@ def _positive_definite(A: list[list[float]]) -> bool:
         return True
     except np.linalg.LinAlgError:
         return False
-
-
-def _symmetrised(A: np.ndarray) -> np.ndarray:
-    """``(A + A^T) / 2`` as a new array, the same floats as ``(A + A.T) * 0.5`` (IEEE addition
-    commutes) at two thirds of its cost: the transpose is copied to contiguous memory first,
-    so the addition runs over two contiguous operands."""
-    out = A.T.copy()
-    out += A
-    out *= 0.5
-    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -253,6 +206,25 @@ class UpdateResult:
         return self.status in ("accepted", "reset")
 
 
+@functools.lru_cache(maxsize=256)
+def _key(source: str, status: str) -> str:
+    """The counter of ``status`` of ``source`` (``odom.accepted``), built once."""
+    return f"{source}.{status}"
+
+
+def _og_result(status: str, parts: tuple[str, str]) -> Any:
+    return lambda d2o, gate: UpdateResult(status, d2o, gate, parts=parts)
+
+
+#: the UpdateResult of each outcome of _kernels.odom_gyro (OG_BOTH .. OG_INVALID), from
+#: (d2_odom, gate)
+_OG_RESULT = (_og_result("accepted", ("accepted", "accepted")),
+              _og_result("accepted", ("accepted", "gated")),
+              _og_result("accepted", ("gated", "accepted")),
+              _og_result("gated", ("gated", "gated")),
+              _og_result("invalid", ("invalid", "invalid")))
+
+
 @dataclass(slots=True)
 class _Meas:
     t_ns: int
@@ -299,13 +271,13 @@ class Ekf:
         self._last_stamp: dict[str, int] = {}
         self._gated_run = 0
         self._seq = 0
-        self._fq_cache: dict[int, tuple[np.ndarray, ...]] = {}
         self._rows_cache: dict[tuple, tuple[int, ...]] = {}
         self._history_ns = int(self.cfg.history_s * 1e9)
-        #: H of the full odom_gyro update, rows 2-3 constant, rows 0-1 set per update (a
-        #: buffer: filling six numbers costs a fifth of building the array; nothing keeps it)
-        self._H4 = np.zeros((4, NX))
-        self._H4[2, 5] = self._H4[3, 5] = self._H4[3, 6] = 1.0
+        c = self.cfg
+        #: the process noise densities squared (x and y, theta, the bias walk): Q's inputs
+        self._q = (float(c.accel_noise) ** 2, float(c.angular_accel_noise) ** 2,
+                   float(c.gyro_bias_walk) ** 2)
+        kern.warm_up()  # compile or load the kernels now, not at the first trial step
 
     # ---------------------------------------------------------------- lifecycle
     @property
@@ -333,41 +305,12 @@ class Ekf:
         self._gated_run = 0
 
     # ---------------------------------------------------------------- prediction
-    def _FQ(self, dt_ns: int) -> tuple[np.ndarray, ...]:
-        """F, F^T and the discrete process noise Q over dt, and their pose blocks ``F[0:3]``,
-        ``F^T[:, 0:3]``, ``Q[0:3, 0:3]`` (contiguous copies; :meth:`output`), cached per dt:
-        the sample periods recur."""
-        fq = self._fq_cache.get(dt_ns)
-        if fq is not None:
-            return fq
-        c = self.cfg
-        dt = dt_ns * 1e-9
-        qa, qw, qb = c.accel_noise ** 2, c.angular_accel_noise ** 2, c.gyro_bias_walk ** 2
-        d2, d3 = dt * dt / 2.0, dt * dt * dt / 3.0
-        Q = np.zeros((NX, NX))
-        for i, q in ((0, qa), (1, qa), (2, qw)):
-            Q[i, i] = q * d3
-            Q[i, i + 3] = Q[i + 3, i] = q * d2
-            Q[i + 3, i + 3] = q * dt
-        Q[6, 6] = qb * dt
-        F = np.eye(NX)
-        F[0, 3] = F[1, 4] = F[2, 5] = dt
-        if len(self._fq_cache) > 256:
-            self._fq_cache.clear()
-        Ft = np.ascontiguousarray(F.T)
-        fq = (F, Ft, Q, F[0:3].copy(), Ft[:, 0:3].copy(), Q[0:3, 0:3].copy())
-        self._fq_cache[dt_ns] = fq
-        return fq
-
     def _propagate(self, x: np.ndarray, P: np.ndarray, dt_ns: int
                    ) -> tuple[np.ndarray, np.ndarray]:
-        """``x' = F x``, ``P' = F P F^T + Q``, F = [[I3, dt I3, 0], [0, I3, 0], [0, 0, 1]].
-        (``ndarray.dot``, not ``@``: the same BLAS calls, the same floats, a microsecond less
-        of dispatch.)"""
-        F, Ft, Q = self._FQ(dt_ns)[0:3]
-        Pn = F.dot(P).dot(Ft)
-        Pn += Q
-        return F.dot(x), Pn
+        """``x' = F x``, ``P' = F P F^T + Q``, F = [[I3, dt I3, 0], [0, I3, 0], [0, 0, 1]]
+        (:func:`mwomr_hil.estimation._kernels.predict`; new arrays)."""
+        qa, qw, qb = self._q
+        return kern.predict(x, P, dt_ns * 1e-9, qa, qw, qb)
 
     def estimate(self, t_ns: int | None = None) -> Estimate:
         """The estimate at ``t_ns`` (predicted forward without changing the filter; a time
@@ -383,19 +326,15 @@ class Ekf:
 
     def output(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """What a controller step needs of :meth:`estimate` (``t_ns`` not before the filter's
-        time): pose, global velocity and the pose's 3x3 covariance, the same floats as
-        ``estimate(t_ns)``'s ``pose``, ``velocity`` and ``covariance[0:3, 0:3]``, with the
-        covariance propagated by the pose block of F alone (``F[0:3] P F[0:3]^T + Q[0:3, 0:3]``:
-        every element is the same BLAS dot product as in the full ``F P F^T``)."""
+        time): pose, global velocity and the pose's 3x3 covariance, ``estimate(t_ns)``'s
+        ``pose``, ``velocity`` and ``covariance[0:3, 0:3]``, with the covariance propagated by
+        the pose block of F alone (:func:`mwomr_hil.estimation._kernels.pose_output`)."""
         x, P, t = self.x, self.P, self.t_ns
         if t is None or t_ns <= t:
             e = self.estimate(t_ns)
             return e.pose, e.velocity, e.covariance[0:3, 0:3].copy()
-        F, _, _, F3, Ft3, Q3 = self._FQ(t_ns - t)
-        xn = F.dot(x)  # a new array: the views do not alias the filter's state
-        C = F3.dot(P).dot(Ft3)
-        C += Q3
-        return xn[0:3], xn[3:6], C
+        qa, qw, _ = self._q
+        return kern.pose_output(x, P, (t_ns - t) * 1e-9, qa, qw)
 
     def pose_at(self, t_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
         """Pose [m, m, rad] and its 3x3 covariance at ``t_ns``, from the history for a past
@@ -564,64 +503,50 @@ class Ekf:
         return res
 
     def _count(self, res: UpdateResult, srcs: tuple[str, ...]) -> None:
+        c = self.counters
         if len(srcs) == 1:
-            self.counters[f"{srcs[0]}.{res.status}"] += 1
+            c[_key(srcs[0], res.status)] += 1
         else:  # odom_gyro: each block's own outcome
             for src, st in zip(srcs, res.parts or (res.status, res.status)):
-                self.counters[f"{src}.{st}"] += 1
+                c[_key(src, st)] += 1
 
     def _apply(self, m: _Meas) -> UpdateResult:
         """Predict to m's stamp and apply it (gated)."""
         t = self.t_ns
         assert t is not None
+        if m.kind == "odom_gyro" and len(m.rows) == 3:  # every step's: one compiled call
+            qa, qw, qb = self._q
+            code, d2o, self.x, self.P = kern.predict_odom_gyro(
+                self.x, self.P, (m.t_ns - t) * 1e-9, qa, qw, qb, np.asarray(m.z, dtype=float),
+                m.R, m.gate, m.gate2)
+            if m.t_ns > t:
+                self.t_ns = int(m.t_ns)
+            return _OG_RESULT[code](d2o, m.gate)
         if m.t_ns > t:  # predict to its stamp
             self.x, self.P = self._propagate(self.x, self.P, m.t_ns - t)
             self.t_ns = int(m.t_ns)
         x, P = self.x, self.P
         if m.kind == "odom_gyro":
             return self._apply_odom_gyro(m, x, P)
-        if m.kind == "gyro":  # h = omega + b_g: H = e5 + e6, scalar S
-            PHt = P[:, 5] + P[:, 6]  # (7,)
-            S = float(PHt[5] + PHt[6]) + float(m.R[0, 0])
-            nu = float(m.z[0]) - float(x[5] + x[6])
-            d2 = nu * nu / S
-            if d2 > m.gate:
-                return UpdateResult("gated", d2, m.gate)
-            K = PHt / S
-            self.x = x + K * nu  # a new array: history snapshots keep references
-            IKH = _I.copy()  # I - K H
-            IKH[:, 5] -= K
-            IKH[:, 6] -= K
-            Pn = IKH.dot(P).dot(IKH.T) + float(m.R[0, 0]) * np.outer(K, K)  # Joseph, see below
-            self.P = _symmetrised(Pn)
-            return UpdateResult("accepted", d2, m.gate)
-        full = len(m.rows) == 3
         rows = list(m.rows)
-        if m.kind == "pose":
-            H = _I[0:3] if full else _I[rows]
-            nu = m.z - (x[0:3] if full else x[rows])
+        if m.kind == "gyro":  # h = omega + b_g: H = e5 + e6
+            H = np.zeros((1, NX))
+            H[0, 5] = H[0, 6] = 1.0
+            nu = np.array([float(m.z[0]) - float(x[5] + x[6])])
+        elif m.kind == "pose":
+            H = np.zeros((len(rows), NX))
+            H[range(len(rows)), rows] = 1.0
+            nu = np.asarray(m.z, dtype=float) - x[rows]
             if 2 in m.rows:  # wrap the heading innovation to (-pi, pi]
                 k = m.rows.index(2)
                 nu[k] = math.remainder(float(nu[k]), 2.0 * math.pi)
         else:  # odom: h = [Theta(theta)^T [vx, vy], omega] (Eqs. 2-3 inverted)
-            th, vx, vy = float(x[2]), float(x[3]), float(x[4])
-            c, s = math.cos(th), math.sin(th)
-            vxb, vyb = c * vx + s * vy, -s * vx + c * vy
-            Hf = np.zeros((3, NX))
-            Hf[0, 2], Hf[0, 3], Hf[0, 4] = vyb, c, s  # d vxb / d theta = -s vx + c vy = vyb
-            Hf[1, 2], Hf[1, 3], Hf[1, 4] = -vxb, -s, c  # d vyb / d theta = -c vx - s vy
-            Hf[2, 5] = 1.0
-            hz = np.array([vxb, vyb, float(x[5])])
-            H = Hf if full else Hf[rows]
-            nu = m.z - (hz if full else hz[rows])
-        # (ndarray.dot throughout: the BLAS calls of @, without its dispatch overhead)
-        PHt = P.dot(H.T)
-        S = H.dot(PHt) + m.R
-        Sinv = _inv_spd(S)
-        if Sinv is None:
-            return UpdateResult("invalid")
-        d2 = float(nu.dot(Sinv).dot(nu))
-        if not math.isfinite(d2):
+            Hf, hz = self._odom_h(x)
+            H = Hf[rows]
+            nu = np.asarray(m.z, dtype=float) - hz[rows]
+        R = np.ascontiguousarray(m.R, dtype=float)
+        PHt, Si, d2, ok = kern.innovate(P, H, R, nu)
+        if not ok:
             return UpdateResult("invalid")
         if m.kind == "pose" and d2 > m.gate:
             self._gated_run += 1
@@ -634,117 +559,66 @@ class Ekf:
             return UpdateResult("gated", d2, m.gate)
         if m.kind == "pose":
             self._gated_run = 0
-        K = PHt.dot(Sinv)  # K = P H^T S^-1
-        self.x = x + K.dot(nu)
-        # Joseph form P = (I - K H) P (I - K H)^T + K R K^T: symmetric and positive
-        # semi-definite by construction, even with rounding errors or a suboptimal gain,
-        # where the short form (I - K H) P slowly loses both (Bucy & Joseph 1968).
-        IKH = _I - K.dot(H)
-        Pn = IKH.dot(P).dot(IKH.T) + K.dot(m.R).dot(K.T)
-        self.P = _symmetrised(Pn)
+        # K = P H^T S^-1 and the Joseph form P = (I - K H) P (I - K H)^T + K R K^T:
+        # symmetric and positive semi-definite by construction, even with rounding errors or
+        # a suboptimal gain, where the short form (I - K H) P slowly loses both (Bucy &
+        # Joseph 1968)
+        self.x, self.P = kern.correct(x, P, H, R, nu, PHt, Si)  # new arrays: snapshots
         return UpdateResult("accepted", d2, m.gate)
+
+    @staticmethod
+    def _odom_h(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The odometry measurement's Jacobian H (3 x 7) and ``h(X)`` (Eqs. 1-3)."""
+        th, vx, vy, w = x[2:6].tolist()
+        c, s = math.cos(th), math.sin(th)
+        vxb, vyb = c * vx + s * vy, -s * vx + c * vy
+        H = np.zeros((3, NX))
+        H[0, 2], H[0, 3], H[0, 4] = vyb, c, s  # d vxb / d theta = -s vx + c vy = vyb
+        H[1, 2], H[1, 3], H[1, 4] = -vxb, -s, c  # d vyb / d theta = -c vx - s vy
+        H[2, 5] = 1.0
+        return H, np.array([vxb, vyb, w])
 
     def _apply_odom_gyro(self, m: _Meas, x: np.ndarray, P: np.ndarray) -> UpdateResult:
         """One update with the odometry rows (Eqs. 1-3, as in :meth:`_apply`) and the gyro
         row ``h = omega + b_g`` stacked: ``H`` ((n+1) x 7), ``R = blockdiag(R_odom, r_g)``.
-
         Gates are marginal, per block: ``d2_odom = nu_o^T S_oo^-1 nu_o`` and
-        ``d2_gyro = nu_g^2 / S_gg``. With both blocks in, ``S^-1`` comes from ``S_oo^-1`` by
-        the Schur complement ``s = S_gg - S_go S_oo^-1 S_og``::
-
-            S^-1 = [[S_oo^-1 + a a^T / s, -a / s], [-a^T / s, 1 / s]],  a = S_oo^-1 S_og
-
-        then ``K = P H^T S^-1`` and the Joseph form, as for every update. (Plain floats for
-        the small parts: a numpy call costs about a microsecond whatever its size; the
-        products are ``ndarray.dot``, the same BLAS calls as ``np.dot`` without its
-        dispatch.)"""
-        th, vx, vy, w, b = x[2:7].tolist()
-        c, s = math.cos(th), math.sin(th)
-        vxb, vyb = c * vx + s * vy, -s * vx + c * vy
-        rows = m.rows
-        no = len(rows)
+        ``d2_gyro = nu_g^2 / S_gg``; the blocks that pass are fused in one correction. For a
+        subset of the odometry rows; the usual case, all three, is one compiled call in
+        :meth:`_apply` (:func:`mwomr_hil.estimation._kernels.predict_odom_gyro`)."""
+        no = len(m.rows)
+        R = m.R
+        rows = list(m.rows)
+        Hf, hz = self._odom_h(x)
+        H = np.zeros((no + 1, NX))
+        H[:no] = Hf[rows]
+        H[no, 5] = H[no, 6] = 1.0
         zl = m.z
-        if no == 3:  # H = [[0, 0, vyb, c, s, 0, 0], [0, 0, -vxb, -s, c, 0, 0], e5, e5 + e6]
-            H = self._H4
-            H[0, 2] = vyb
-            H[0, 3] = c
-            H[0, 4] = s
-            H[1, 2] = -vxb
-            H[1, 3] = -s
-            H[1, 4] = c
-            nu = [zl[0] - vxb, zl[1] - vyb, zl[2] - w, zl[3] - w - b]
-        else:
-            full = (((0.0, 0.0, vyb, c, s, 0.0, 0.0), vxb),
-                    ((0.0, 0.0, -vxb, -s, c, 0.0, 0.0), vyb),
-                    ((0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0), w))
-            H = np.array([full[r][0] for r in rows] + [(0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0)])
-            nu = [zl[i] - full[r][1] for i, r in enumerate(rows)] + [zl[no] - w - b]
-        PHt = P.dot(H.T)  # (7, n+1)
-        S = H.dot(PHt)
-        S += m.R
-        Sl = S.tolist()
-        sg = Sl[no][no]
-        if no == 3:  # unrolled: the usual case
-            (s00, s01, s02, o0), (_, s11, s12, o1), (_, _, s22, o2), _ = Sl
-            A = inv_sym3(s00, s01, s02, s11, s12, s22)  # S_oo^-1 (adjugate)
-            if A is None or not sg > 0.0:
-                return UpdateResult("invalid", parts=("invalid", "invalid"))
-            (a00, a01, a02), (_, a11, a12), (_, _, a22) = A
-            n0, n1, n2, ng = nu
-            d2o = (a00 * n0 * n0 + a11 * n1 * n1 + a22 * n2 * n2
-                   + 2.0 * (a01 * n0 * n1 + a02 * n0 * n2 + a12 * n1 * n2))
-        else:
-            A = _inv_small([row[:no] for row in Sl[:no]])
-            if A is None or not sg > 0.0:
-                return UpdateResult("invalid", parts=("invalid", "invalid"))
-            nuo = nu[:no]
-            d2o = sum(nuo[i] * A[i][j] * nuo[j] for i in range(no) for j in range(no))
-            ng = nu[no]
-        d2g = ng * ng / sg
-        if not (math.isfinite(d2o) and math.isfinite(d2g)):
+        nu = np.array([zl[i] - hz[r] for i, r in enumerate(rows)]
+                      + [zl[no] - float(x[5]) - float(x[6])])
+        C = np.ascontiguousarray  # the kernels' signatures are for contiguous arrays
+        PHt, Si, d2o, ok = kern.innovate(P, C(H[:no]), C(R[:no, :no]), C(nu[:no]))
+        sg = float(R[no, no] + P[5, 5] + P[5, 6] + P[6, 5] + P[6, 6])
+        d2g = float(nu[no]) ** 2 / sg if sg > 0.0 else math.nan
+        if not (ok and math.isfinite(d2g)):
             return UpdateResult("invalid", d2o, m.gate, parts=("invalid", "invalid"))
         ok_o, ok_g = d2o <= m.gate, d2g <= m.gate2
-        if ok_o and ok_g and no == 3:
+        if ok_o and ok_g:
             parts = ("accepted", "accepted")
-            q0 = a00 * o0 + a01 * o1 + a02 * o2  # q = S_oo^-1 S_og
-            q1 = a01 * o0 + a11 * o1 + a12 * o2
-            q2 = a02 * o0 + a12 * o1 + a22 * o2
-            sc = sg - (o0 * q0 + o1 * q1 + o2 * q2)  # Schur complement
-            if not sc > 0.0:
+            PHt, Si, _, ok = kern.innovate(P, H, R, nu)
+            if not ok:
                 return UpdateResult("invalid", d2o, m.gate, parts=("invalid", "invalid"))
-            r = 1.0 / sc
-            p0, p1, p2 = q0 * r, q1 * r, q2 * r
-            Si = np.array((a00 + q0 * p0, a01 + q0 * p1, a02 + q0 * p2, -p0,  # (flat: the
-                           a01 + q1 * p0, a11 + q1 * p1, a12 + q1 * p2, -p1,  # cheapest array)
-                           a02 + q2 * p0, a12 + q2 * p1, a22 + q2 * p2, -p2,
-                           -p0, -p1, -p2, r)).reshape(4, 4)
-            R = m.R
-        elif ok_o and ok_g:
-            parts = ("accepted", "accepted")
-            og = [Sl[i][no] for i in range(no)]  # S_og
-            a = [sum(A[i][j] * og[j] for j in range(no)) for i in range(no)]  # S_oo^-1 S_og
-            sc = sg - sum(og[i] * a[i] for i in range(no))  # Schur complement
-            if not sc > 0.0:
-                return UpdateResult("invalid", d2o, m.gate, parts=("invalid", "invalid"))
-            r = 1.0 / sc
-            Si = [[A[i][j] + a[i] * a[j] * r for j in range(no)] + [-a[i] * r]
-                  for i in range(no)]
-            Si.append([-v * r for v in a] + [r])
-            R = m.R
         elif ok_o:  # the odometry block alone
             parts = ("accepted", "gated")
-            H, PHt, R, Si, nu = H[:no], PHt[:, :no], m.R[:no, :no], A, nu[:no]
+            H, R, nu = C(H[:no]), C(R[:no, :no]), C(nu[:no])
         elif ok_g:  # the gyro row alone
             parts = ("gated", "accepted")
-            H, PHt, R, Si, nu = H[no:], PHt[:, no:], m.R[no:, no:], [[1.0 / sg]], nu[no:]
+            H, R, nu = C(H[no:]), C(R[no:, no:]), C(nu[no:])
+            PHt, Si, _, ok = kern.innovate(P, H, R, nu)
+            if not ok:
+                return UpdateResult("invalid", d2o, m.gate, parts=("invalid", "invalid"))
         else:
             return UpdateResult("gated", d2o, m.gate, parts=("gated", "gated"))
-        K = PHt.dot(Si)  # K = P H^T S^-1
-        self.x = x + K.dot(nu)  # a new array: history snapshots keep references
-        IKH = _I - K.dot(H)  # Joseph form, see _apply
-        Pn = IKH.dot(P).dot(IKH.T)
-        Pn += K.dot(R).dot(K.T)
-        self.P = _symmetrised(Pn)
+        self.x, self.P = kern.correct(x, P, H, C(R), nu, PHt, Si)
         return UpdateResult("accepted", d2o, m.gate, parts=parts)
 
     def _reset_pose(self, m: _Meas) -> None:

@@ -38,6 +38,7 @@ from typing import Any, Mapping, Protocol, Sequence
 import numpy as np
 
 from ..plant.sensors import RoomMap, SensorConfigError, _dataclass_from
+from . import _kernels as kern
 from .sym3 import adj3, inv_sym3
 
 __all__ = ["LocalizerConfig", "ScanFit", "LidarLocalizer", "ScanLike", "scan_to_body_points",
@@ -173,29 +174,6 @@ def _min_eig3(H: Sequence[Sequence[float]]) -> float:
     return q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
 
 
-def _median(a: np.ndarray) -> float:
-    """``np.median`` of a 1-D array, the same float, by partition (np.median's own
-    overhead is several times the partition)."""
-    m = a.shape[0]
-    k1, k2 = (m - 1) // 2, m // 2
-    if k1 == k2:
-        return float(np.partition(a, k1)[k1])
-    p = np.partition(a, (k1, k2))
-    return float((p[k1] + p[k2]) / 2.0)
-
-
-def _huber_weights(ar: np.ndarray, inl: np.ndarray, h: float) -> np.ndarray:
-    """Huber weights of the absolute residuals ``ar`` [m], zero outside ``inl``: 1 up to
-    ``h``, ``h / |r|`` beyond; written ``min(h / max(|r|, 1e-12), 1)``, the same floats as
-    ``where(|r| <= h, 1, h / max(|r|, 1e-12))`` (``h / |r| >= 1`` exactly when ``|r| <= h``) in
-    two ufuncs fewer."""
-    w = np.maximum(ar, 1e-12)
-    np.divide(h, w, out=w)
-    np.minimum(w, 1.0, out=w)
-    w *= inl
-    return w
-
-
 def _beam_trig(n: int, angle_min: float, angle_increment: float, mount_yaw: float
                ) -> tuple[np.ndarray, np.ndarray]:
     """``cos`` and ``sin`` of every beam's bearing in the body frame,
@@ -276,41 +254,14 @@ class LidarLocalizer:
         ln = np.sqrt(self._len2)
         self._n = np.stack([-e[:, 1] / ln, e[:, 0] / ln], axis=1)  # (S, 2) unit normals
         self._nc = np.einsum("ij,ij->i", self._n, self._a)  # (S,) n . a
-        self._nx, self._ny = self._n[:, 0].copy(), self._n[:, 1].copy()  # (S,) contiguous
-        # (S, 1) columns: the association works on (S, N) arrays, whose long axis is the
-        # contiguous one (an (N, S) broadcast over four columns costs twice as much)
-        self._ax, self._ay = self._a[:, 0:1].copy(), self._a[:, 1:2].copy()
-        self._ex, self._ey = e[:, 0:1].copy(), e[:, 1:2].copy()
-        self._il2 = self._inv_len2[:, None].copy()
+        #: the compiled fit's map (_kernels.associate_moments): rows [a_x, a_y, e_x, e_y,
+        #: 1/|e|^2] and [n_x, n_y, n . a]
+        self._seg = np.ascontiguousarray(np.column_stack([self._a, e, self._inv_len2]))
+        self._nrm = np.ascontiguousarray(np.column_stack([self._n, self._nc]))
+        kern.warm_up()
         self.n_fits = 0
         self.n_rejected = 0
-        self._rows = np.arange(0)
         self._trig: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
-
-    def _associate(self, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest segment of each world point (px, py) (N,): its index and the distance [m]
-        (point-to-segment: the projection ``u = clip(w . e / |e|^2, 0, 1)`` is clamped to the
-        segment's ends). Arrays are (S, N); ``max`` then ``min`` is ``clip`` (np.clip's
-        Python wrapper costs more than both ufuncs; the two differ only in the sign of a
-        zero u, which moves nothing: ``w - 0 e = w``)."""
-        ex, ey = self._ex, self._ey
-        wx = px - self._ax  # (S, N)
-        wy = py - self._ay
-        u = wx * ex
-        u += wy * ey
-        u *= self._il2
-        np.maximum(u, 0.0, out=u)
-        np.minimum(u, 1.0, out=u)
-        wx -= u * ex
-        wy -= u * ey
-        wx *= wx
-        wy *= wy
-        wx += wy  # d^2
-        j = wx.argmin(axis=0)
-        n = j.shape[0]
-        if self._rows.shape[0] != n:
-            self._rows = np.arange(n)
-        return j, np.sqrt(wx.take(j * n + self._rows))
 
     def fit(self, scan: ScanLike, prior: Sequence[float],
             sweep: Sequence[float] | None = None) -> ScanFit:
@@ -342,7 +293,8 @@ class LidarLocalizer:
         if n < c.min_points:
             return reject("too_few_points", f"too few valid beams ({n} < {c.min_points})")
         bx, by = pts[:, 0].copy(), pts[:, 1].copy()  # contiguous: every product is on them
-        gate = c.gate_max
+        gate = float(c.gate_max)
+        huber = float(c.huber)  # float arguments: the kernels' compiled signatures
         converged = False
         it = 0
         n_assoc = 0
@@ -361,32 +313,21 @@ class LidarLocalizer:
         # converged pose until they no longer move it)
         for it in range(1, c.max_iterations + 1):
             if math.hypot(x - ax, y - ay) > c.reassoc_xy or abs(th - ath) > c.reassoc_theta:
-                ct, st = math.cos(th), math.sin(th)
-                px = x + (ct * bx - st * by)  # world points, (N,)
-                py = y + (st * bx + ct * by)
-                jj, dist = self._associate(px, py)
+                # associate each point with its nearest segment, the inliers (distance <
+                # gate), the median absolute inlier residual, and the Huber-weighted moments
+                # sum_i w_i M_i M_i^T (compiled: mwomr_hil.estimation._kernels)
+                m, mad, mo_a, M, inl = kern.associate_moments(x, y, th, bx, by, self._seg,
+                                                               self._nrm, gate, huber)
                 n_assoc += 1
-                nx, ny = self._nx[jj], self._ny[jj]
-                k = self._nc[jj]
-                r = nx * px + ny * py - k  # signed [m]
-                inl = dist < gate
-                m = int(np.count_nonzero(inl))
                 if m < c.min_points:
                     return reject("too_few_points",
                                   f"too few associated points ({m} < {c.min_points})", it=it)
-                ar = np.abs(r)
                 # next gate: a few robust sigmas of the inlier residuals
-                mad = _median(ar[inl])
                 gate = min(c.gate_max, max(c.gate_min, c.gate_sigmas * 1.4826 * mad))
-                w = _huber_weights(ar, inl, c.huber)
-                M = np.array((nx, ny, nx * bx + ny * by, ny * bx - nx * by, k))  # (5, N)
-                mo = np.dot(M * w, M.T).tolist()  # weighted moments sum_i w_i M_i M_i^T
+                mo = mo_a.tolist()
                 ax, ay, ath = wx, wy, wth = x, y, th
             elif x != wx or y != wy or th != wth:  # refresh the weights at the new pose
-                ct, st = math.cos(th), math.sin(th)
-                ar = np.abs(np.dot((x, y, ct, st, -1.0), M))
-                w = _huber_weights(ar, inl, c.huber)
-                mo = np.dot(M * w, M.T).tolist()
+                mo = kern.refresh_moments(x, y, th, M, inl, huber).tolist()
                 wx, wy, wth = x, y, th
             (Sxx, Sxy, Sxa, Sxg, Sxk), (_, Syy, Sya, Syg, Syk), (_, _, Saa, Sag, Sak), \
                 (_, _, _, Sgg, Sgk), _ = mo
@@ -418,22 +359,14 @@ class LidarLocalizer:
         # T = [e_x; e_y; (0, 0, -sin th, cos th, 0)], so sum w J J^T = T (sum w M M^T) T^T,
         # and r = (x, y, cos th, sin th, -1) . M.
         ct, st = math.cos(th), math.sin(th)
-        px = x + (ct * bx - st * by)
-        py = y + (st * bx + ct * by)
-        jj, dist = self._associate(px, py)
+        m, mi_a, mw_a = kern.final_moments(x, y, th, bx, by, self._seg, self._nrm, gate,
+                                           huber)
         n_assoc += 1
-        nx, ny = self._nx[jj], self._ny[jj]
-        M = np.array((nx, ny, nx * bx + ny * by, ny * bx - nx * by, self._nc[jj]))
-        r = np.dot((x, y, ct, st, -1.0), M)
-        ar = np.abs(r)
-        inl = dist < gate
-        m = int(np.count_nonzero(inl))
         pose = np.array([x, y, th])
         if m < 3:
             return reject("no_inliers", "no inliers at the solution", pose=pose, it=it)
-        wi = _huber_weights(ar, inl, c.huber)
-        mi = np.dot(M * inl, M.T).tolist()  # sum over the inliers of M M^T
-        mw = np.dot(M * wi, M.T).tolist()  # ... Huber-weighted
+        mi = mi_a.tolist()  # sum over the inliers of M M^T
+        mw = mw_a.tolist()  # ... Huber-weighted
         v = (x, y, ct, st, -1.0)
         rr = sum([v[i] * mi[i][j] * v[j] for i in range(5) for j in range(5)])  # sum r_i^2
         rms = float(math.sqrt(max(rr, 0.0) / m))

@@ -635,6 +635,8 @@ def run_experiment_distributed(exp: ExperimentSpec, out_dir: str | os.PathLike[s
         raise ManagerError("--compose with TLS: each process has one identity, and the access "
                            "control gives the estimator and the controller different keys; run "
                            "them as separate processes")
+    if mode == "managed":
+        _warm_kernels(trials)
     done = 0
     interrupted = False
     try:
@@ -647,6 +649,18 @@ def run_experiment_distributed(exp: ExperimentSpec, out_dir: str | os.PathLike[s
         if user.rt_priority:  # the report and its figures are no real-time work
             set_default_scheduling()
     return [r for r in results if r is not None], paths
+
+
+def _warm_kernels(trials: Sequence[TrialSpec]) -> None:
+    """Compile the EKF's kernels into numba's cache here, before the node processes start,
+    if a trial runs the EKF: on a fresh install the compilation takes seconds (8 s on a
+    2-core PC), which each node would otherwise spend in its own start-up, and a slow machine
+    could then miss ``timeouts.startup_s``; with the cache filled each node loads them in
+    about 0.3 s (mwomr_hil.estimation._kernels)."""
+    from ..estimation.pluggable import estimator_type
+    if any(estimator_type(t.estimator) == "ekf" for t in trials):
+        from ..estimation import _kernels
+        _kernels.warm_up()
 
 
 @contextlib.contextmanager

@@ -97,6 +97,11 @@ class EstimatorNode(TrialNode):
             for t in trials.values():
                 need |= inputs(t, every)
             self.SUBSCRIBES = {k: v for k, v in every.items() if k in need}
+        # the EKF's compiled kernels, before this node announces itself: a first start
+        # compiles them into numba's cache (seconds), later ones load them (~0.3 s); a
+        # trial's prepare must not wait for either
+        from ..estimation import _kernels
+        _kernels.warm_up()
         super().__init__(session, trials, robot, **kw)
         self.algo: Estimator | None = None
         #: the last prepared trial's algorithm, kept after the trial for its health counters

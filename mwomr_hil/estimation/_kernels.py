@@ -1,0 +1,433 @@
+"""The EKF's arithmetic, compiled (numba): prediction, the Kalman correction, the odometry +
+gyro update of every control step, the estimate a step publishes, and the per-point work of
+the scan fit (association to the map's segments and the Gauss-Newton moments).
+
+Why compiled: the filter is 7 states; in numpy every product is a call of about a
+microsecond whatever its size, and the odometry + gyro update of one step took about 20
+such calls (20 us in process, several times that inside a node process that has just woken
+up, on the lockstep step's path: docs/performance.md section 5f). The same arithmetic in
+loops compiled by numba takes about a microsecond, and the step's estimate leaves that
+much sooner.
+
+The formulas are the ones :mod:`mwomr_hil.estimation.ekf` documents (F, Q, the odometry
+``h(X)`` of Eqs. 1-3, the Joseph form); the floats differ from numpy's in the last bits
+(BLAS sums in another order). Every function takes and returns float64 arrays and never
+modifies its inputs (the filter's history keeps references to its states).
+
+Compiled on first use and cached next to this file (numba ``cache=True``; where that
+directory is not writable, numba's user cache): :func:`warm_up` compiles or loads every
+kernel, so that the first trial step does not pay for it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["predict", "pose_output", "innovate", "correct", "odom_gyro", "predict_odom_gyro",
+           "associate_moments",
+           "refresh_moments", "final_moments", "warm_up",
+           "OG_BOTH", "OG_ODOM", "OG_GYRO", "OG_GATED", "OG_INVALID"]
+
+#: :func:`odom_gyro`'s outcome: both blocks fused, the odometry block alone, the gyro row
+#: alone, both gated, invalid (a singular or non-positive innovation covariance, non-finite
+#: distances)
+OG_BOTH, OG_ODOM, OG_GYRO, OG_GATED, OG_INVALID = 0, 1, 2, 3, 4
+
+_opts = dict(cache=True, nogil=True, error_model="numpy")
+
+
+@njit(**_opts)
+def predict(x, P, dt, qa, qw, qb):  # pragma: no cover (compiled; tested through its results)
+    """``x' = F x``, ``P' = F P F^T + Q`` with ``F = [[I3, dt I3, 0], [0, I3, 0], [0, 0, 1]]``
+    and the white-acceleration Q of the module docstring of :mod:`..ekf` (densities qa for
+    x and y, qw for theta, qb for the bias walk, all squared). P' is exactly symmetric (its
+    upper triangle is computed and mirrored)."""
+    n = 7
+    xn = x.copy()
+    xn[0] += dt * x[3]
+    xn[1] += dt * x[4]
+    xn[2] += dt * x[5]
+    A = P.copy()  # F P: rows 0..2 += dt rows 3..5
+    for i in range(3):
+        for j in range(n):
+            A[i, j] += dt * P[i + 3, j]
+    Pn = np.empty((n, n))
+    for i in range(n):  # (F P) F^T: columns 0..2 += dt columns 3..5
+        for j in range(i, n):
+            v = A[i, j] + dt * A[i, j + 3] if j < 3 else A[i, j]
+            Pn[i, j] = v
+    d2, d3 = dt * dt / 2.0, dt * dt * dt / 3.0
+    for i in range(3):
+        q = qw if i == 2 else qa
+        Pn[i, i] += q * d3
+        Pn[i, i + 3] += q * d2
+        Pn[i + 3, i + 3] += q * dt
+    Pn[6, 6] += qb * dt
+    for i in range(n):
+        for j in range(i):
+            Pn[i, j] = Pn[j, i]
+    return xn, Pn
+
+
+@njit(**_opts)
+def pose_output(x, P, dt, qa, qw):  # pragma: no cover
+    """The pose, global velocity and pose covariance of :func:`predict` over ``dt``, without
+    the rest of the prediction: ``(x[0:3] + dt x[3:6], x[3:6], (F P F^T + Q)[0:3, 0:3])``."""
+    pose = np.empty(3)
+    vel = np.empty(3)
+    for i in range(3):
+        pose[i] = x[i] + dt * x[i + 3]
+        vel[i] = x[i + 3]
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            v = (P[i, j] + dt * P[i + 3, j]) + dt * (P[i, j + 3] + dt * P[i + 3, j + 3])
+            C[i, j] = v
+            C[j, i] = v
+    d3 = dt * dt * dt / 3.0
+    C[0, 0] += qa * d3
+    C[1, 1] += qa * d3
+    C[2, 2] += qw * d3
+    return pose, vel, C
+
+
+@njit(**_opts)
+def _inv_spd(S):  # pragma: no cover
+    """Inverse of a small symmetric positive definite matrix by Cholesky; (inverse, True),
+    or (garbage, False) if it is not positive definite or not finite."""
+    m = S.shape[0]
+    L = np.zeros((m, m))
+    for j in range(m):
+        s = S[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not (s > 0.0) or not math.isfinite(s):
+            return L, False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, m):
+            t = S[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+    Li = np.zeros((m, m))  # L^-1, lower triangular
+    for j in range(m):
+        Li[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, m):
+            t = 0.0
+            for k in range(j, i):
+                t -= L[i, k] * Li[k, j]
+            Li[i, j] = t / L[i, i]
+    Si = np.empty((m, m))  # S^-1 = L^-T L^-1, symmetric
+    for i in range(m):
+        for j in range(i, m):
+            t = 0.0
+            for k in range(j, m):
+                t += Li[k, i] * Li[k, j]
+            Si[i, j] = t
+            Si[j, i] = t
+    return Si, True
+
+
+@njit(**_opts)
+def innovate(P, H, R, nu):  # pragma: no cover
+    """``P H^T``, ``S^-1`` of ``S = H P H^T + R`` and ``d^2 = nu^T S^-1 nu``; ``ok`` False
+    if S is not positive definite or d^2 not finite."""
+    m = H.shape[0]
+    n = P.shape[0]
+    PHt = np.zeros((n, m))
+    for i in range(n):
+        for r in range(m):
+            t = 0.0
+            for k in range(n):
+                t += P[i, k] * H[r, k]
+            PHt[i, r] = t
+    S = np.empty((m, m))
+    for a in range(m):
+        for b in range(a, m):
+            t = 0.0
+            for k in range(n):
+                t += H[a, k] * PHt[k, b]
+            t += 0.5 * (R[a, b] + R[b, a])
+            S[a, b] = t
+            S[b, a] = t
+    Si, ok = _inv_spd(S)
+    d2 = math.nan
+    if ok:
+        d2 = 0.0
+        for a in range(m):
+            for b in range(m):
+                d2 += nu[a] * Si[a, b] * nu[b]
+        ok = math.isfinite(d2)
+    return PHt, Si, d2, ok
+
+
+@njit(**_opts)
+def _mm(A, B, transpose_b):  # pragma: no cover
+    """``A B`` (or ``A B^T``) of small matrices, by loops."""
+    n, k = A.shape
+    m = B.shape[0] if transpose_b else B.shape[1]
+    C = np.empty((n, m))
+    for i in range(n):
+        for j in range(m):
+            t = 0.0
+            for r in range(k):
+                t += A[i, r] * (B[j, r] if transpose_b else B[r, j])
+            C[i, j] = t
+    return C
+
+
+@njit(**_opts)
+def correct(x, P, H, R, nu, PHt, Si):  # pragma: no cover
+    """The Kalman correction with the gain ``K = P H^T S^-1``: ``x + K nu`` and the Joseph
+    form ``(I - K H) P (I - K H)^T + K R K^T``, symmetric and positive semi-definite by
+    construction even with rounding errors (Bucy & Joseph 1968); returned symmetrised."""
+    n = P.shape[0]
+    K = _mm(PHt, Si, False)
+    xn = x.copy()
+    xn += _mm(K, nu.reshape(-1, 1), False)[:, 0]
+    A = -_mm(K, H, False)  # I - K H
+    for i in range(n):
+        A[i, i] += 1.0
+    C = _mm(_mm(A, P, False), A, True)
+    C += _mm(_mm(K, R, False), K, True)
+    Pn = np.empty((n, n))
+    for i in range(n):
+        for j in range(i, n):
+            v = 0.5 * (C[i, j] + C[j, i])
+            Pn[i, j] = v
+            Pn[j, i] = v
+    return xn, Pn
+
+
+@njit(**_opts)
+def odom_gyro(x, P, z, R, gate, gate2):  # pragma: no cover
+    """One update of a full odometry measurement ``z[0:3] = [xdot_b, ydot_b, thetadot]``
+    (``h = [Theta(theta)^T [vx, vy], omega]``, Eqs. 1-3) and a gyro rate ``z[3]``
+    (``h = omega + b_g``) of the same stamp, ``R = blockdiag(R_odom, r_g)`` (4 x 4).
+
+    Each block is gated on its own marginal Mahalanobis distance (``d2_odom`` on
+    ``S[0:3, 0:3]`` against ``gate``, ``d2_gyro = nu_g^2 / S[3, 3]`` against ``gate2``); the
+    blocks that pass are fused in one correction. Returns ``(outcome, d2_odom, x', P')``
+    with outcome one of the ``OG_*`` codes (x', P' are the inputs unless fused)."""
+    th, vx, vy, w, b = x[2], x[3], x[4], x[5], x[6]
+    c, s = math.cos(th), math.sin(th)
+    vxb = c * vx + s * vy
+    vyb = -s * vx + c * vy
+    H = np.zeros((4, 7))
+    H[0, 2] = vyb  # d vxb / d theta = -s vx + c vy
+    H[0, 3] = c
+    H[0, 4] = s
+    H[1, 2] = -vxb  # d vyb / d theta = -c vx - s vy
+    H[1, 3] = -s
+    H[1, 4] = c
+    H[2, 5] = 1.0
+    H[3, 5] = 1.0
+    H[3, 6] = 1.0
+    nu = np.empty(4)
+    nu[0] = z[0] - vxb
+    nu[1] = z[1] - vyb
+    nu[2] = z[2] - w
+    nu[3] = z[3] - w - b
+    PHt, Si, d2, ok = innovate(P, H[0:3], R[0:3, 0:3], nu[0:3])  # the odometry block
+    if not ok:
+        return OG_INVALID, d2, x, P
+    sg = R[3, 3]  # S_gg = P_55 + 2 P_56 + P_66 + r_g
+    sg += P[5, 5] + P[5, 6] + P[6, 5] + P[6, 6]
+    if not sg > 0.0:
+        return OG_INVALID, d2, x, P
+    d2g = nu[3] * nu[3] / sg
+    if not math.isfinite(d2g):
+        return OG_INVALID, d2, x, P
+    ok_o, ok_g = d2 <= gate, d2g <= gate2
+    if ok_o and ok_g:
+        PHt, Si, _, ok = innovate(P, H, R, nu)
+        if not ok:
+            return OG_INVALID, d2, x, P
+        xn, Pn = correct(x, P, H, R, nu, PHt, Si)
+        return OG_BOTH, d2, xn, Pn
+    if ok_o:
+        xn, Pn = correct(x, P, H[0:3], R[0:3, 0:3], nu[0:3], PHt, Si)
+        return OG_ODOM, d2, xn, Pn
+    if ok_g:
+        PHt, Si, _, ok = innovate(P, H[3:4], R[3:4, 3:4], nu[3:4])
+        if not ok:
+            return OG_INVALID, d2, x, P
+        xn, Pn = correct(x, P, H[3:4], R[3:4, 3:4], nu[3:4], PHt, Si)
+        return OG_GYRO, d2, xn, Pn
+    return OG_GATED, d2, x, P
+
+
+@njit(**_opts)
+def predict_odom_gyro(x, P, dt, qa, qw, qb, z, R, gate, gate2):  # pragma: no cover
+    """:func:`predict` over ``dt`` (none if ``dt <= 0``), then :func:`odom_gyro`: one call
+    for the update of every control step. ``(outcome, d2_odom, x', P')``; x', P' are the
+    predicted state unless fused."""
+    if dt > 0.0:
+        x, P = predict(x, P, dt, qa, qw, qb)
+    return odom_gyro(x, P, z, R, gate, gate2)
+
+
+# ------------------------------------------------------------------ scan fit (lidar_loc)
+
+@njit(**_opts)
+def _nearest(px, py, seg):  # pragma: no cover
+    """The nearest segment of world point (px, py) and its squared point-to-segment
+    distance; ``seg`` (S, 5) rows ``[a_x, a_y, e_x, e_y, 1/|e|^2]`` (start, direction)."""
+    best = 0
+    bd = math.inf
+    for j in range(seg.shape[0]):
+        wx = px - seg[j, 0]
+        wy = py - seg[j, 1]
+        ex, ey = seg[j, 2], seg[j, 3]
+        u = (wx * ex + wy * ey) * seg[j, 4]
+        u = min(max(u, 0.0), 1.0)  # the projection clamped to the segment's ends
+        wx -= u * ex
+        wy -= u * ey
+        d = wx * wx + wy * wy
+        if d < bd:
+            bd = d
+            best = j
+    return best, bd
+
+
+@njit(**_opts)
+def _moments(M, w):  # pragma: no cover
+    """``sum_i w_i M_i M_i^T`` (5 x 5) of the columns of M (5, N)."""
+    mo = np.zeros((5, 5))
+    n = M.shape[1]
+    for i in range(n):
+        wi = w[i]
+        if wi == 0.0:
+            continue
+        for a in range(5):
+            va = wi * M[a, i]
+            for b in range(a, 5):
+                mo[a, b] += va * M[b, i]
+    for a in range(5):
+        for b in range(a):
+            mo[a, b] = mo[b, a]
+    return mo
+
+
+@njit(**_opts)
+def _huber(ar, inl, h):  # pragma: no cover
+    """Huber weights of the absolute residuals ``ar``, zero outside ``inl``:
+    ``min(h / max(|r|, 1e-12), 1)``."""
+    n = ar.shape[0]
+    w = np.zeros(n)
+    for i in range(n):
+        if inl[i]:
+            w[i] = min(h / max(ar[i], 1e-12), 1.0)
+    return w
+
+
+@njit(**_opts)
+def _associate(x, y, th, bx, by, seg, nrm):  # pragma: no cover
+    """Points (bx, by) in the body frame placed at pose (x, y, th), each associated with its
+    nearest segment: ``M`` (5, N), the columns ``(n_x, n_y, n . b, n x b, n . a)`` of the
+    residual ``r = (x, y, cos th, sin th, -1) . M`` (``nrm`` (S, 3) rows ``[n_x, n_y, n . a]``),
+    the signed residuals r and the distances to the segments."""
+    n = bx.shape[0]
+    ct, st = math.cos(th), math.sin(th)
+    M = np.empty((5, n))
+    r = np.empty(n)
+    dist = np.empty(n)
+    for i in range(n):
+        px = x + (ct * bx[i] - st * by[i])
+        py = y + (st * bx[i] + ct * by[i])
+        j, d2 = _nearest(px, py, seg)
+        nx, ny, k = nrm[j, 0], nrm[j, 1], nrm[j, 2]
+        M[0, i] = nx
+        M[1, i] = ny
+        M[2, i] = nx * bx[i] + ny * by[i]
+        M[3, i] = ny * bx[i] - nx * by[i]
+        M[4, i] = k
+        r[i] = nx * px + ny * py - k
+        dist[i] = math.sqrt(d2)
+    return M, r, dist
+
+
+@njit(**_opts)
+def associate_moments(x, y, th, bx, by, seg, nrm, gate, h):  # pragma: no cover
+    """One association of the Gauss-Newton loop (lidar_loc.LidarLocalizer.fit_points):
+    ``(m, mad, mo, M, inl)``: the number of inliers (distance < ``gate``), the median
+    absolute residual of the inliers (nan if none), the Huber-weighted moments
+    ``sum w M M^T``, M and the inlier mask."""
+    M, r, dist = _associate(x, y, th, bx, by, seg, nrm)
+    n = bx.shape[0]
+    inl = dist < gate
+    m = 0
+    for i in range(n):
+        if inl[i]:
+            m += 1
+    ar = np.abs(r)
+    mad = math.nan
+    if m > 0:
+        sel = np.empty(m)
+        k = 0
+        for i in range(n):
+            if inl[i]:
+                sel[k] = ar[i]
+                k += 1
+        sel.sort()
+        mad = sel[(m - 1) // 2] if m % 2 == 1 else (sel[m // 2 - 1] + sel[m // 2]) / 2.0
+    w = _huber(ar, inl, h)
+    return m, mad, _moments(M, w), M, inl
+
+
+@njit(**_opts)
+def refresh_moments(x, y, th, M, inl, h):  # pragma: no cover
+    """The Huber-weighted moments at a new pose with the association kept (IRLS)."""
+    n = M.shape[1]
+    ct, st = math.cos(th), math.sin(th)
+    ar = np.empty(n)
+    for i in range(n):
+        ar[i] = abs(x * M[0, i] + y * M[1, i] + ct * M[2, i] + st * M[3, i] - M[4, i])
+    return _moments(M, _huber(ar, inl, h))
+
+
+@njit(**_opts)
+def final_moments(x, y, th, bx, by, seg, nrm, gate, h):  # pragma: no cover
+    """The association at the solution: ``(m, mi, mw)``, the number of inliers, their
+    moments ``sum M M^T`` and the Huber-weighted ones."""
+    M, r, dist = _associate(x, y, th, bx, by, seg, nrm)
+    inl = dist < gate
+    m = 0
+    ones = np.zeros(bx.shape[0])
+    for i in range(bx.shape[0]):
+        if inl[i]:
+            m += 1
+            ones[i] = 1.0
+    return m, _moments(M, ones), _moments(M, _huber(np.abs(r), inl, h))
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel for its float64 signature, once per
+    process; the estimator calls it when it is built, before any trial step."""
+    global _warm
+    if _warm:
+        return
+    x = np.zeros(7)
+    P = np.eye(7)
+    xn, Pn = predict(x, P, 0.01, 1.0, 4.0, 1e-8)
+    pose_output(xn, Pn, 0.01, 1.0, 4.0)
+    odom_gyro(xn, Pn, np.zeros(4), np.eye(4), 1.0, 1.0)
+    predict_odom_gyro(xn, Pn, 0.01, 1.0, 4.0, 1e-8, np.zeros(4), np.eye(4), 1.0, 1.0)
+    H = np.zeros((3, 7))
+    H[0, 0] = H[1, 1] = H[2, 2] = 1.0
+    PHt, Si, _, _ = innovate(Pn, H, np.eye(3), np.zeros(3))
+    correct(xn, Pn, H, np.eye(3), np.zeros(3), PHt, Si)
+    seg = np.array([[0.0, 0.0, 1.0, 0.0, 1.0]])
+    nrm = np.array([[0.0, 1.0, 0.0]])
+    b = np.zeros(3)
+    _, _, _, M, inl = associate_moments(0.0, 0.0, 0.0, b, b, seg, nrm, 1.0, 0.01)
+    refresh_moments(0.0, 0.0, 0.0, M, inl, 0.01)
+    final_moments(0.0, 0.0, 0.0, b, b, seg, nrm, 1.0, 0.01)
+    _warm = True
