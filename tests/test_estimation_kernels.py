@@ -143,19 +143,71 @@ def test_odom_gyro_invalid_on_non_finite_input(state: tuple) -> None:
     assert code == k.OG_INVALID and xn is x and Pn is P
 
 
-def test_predict_odom_gyro_is_predict_then_odom_gyro(state: tuple) -> None:
+def test_step_odom_gyro_is_predict_then_odom_gyro_then_the_estimate(state: tuple) -> None:
     x, P = state
-    R = np.eye(4) * 1e-4
+    R = np.zeros((4, 4))
+    R[0:3, 0:3] = [[1e-4, 2e-6, 1e-6], [2e-6, 2e-4, -1e-6], [1e-6, -1e-6, 3e-4]]
+    R[3, 3] = 1e-6
     z = odom_H(x)[0] + 1e-3
+    args = (*z, R[0, 0], R[0, 1], R[0, 2], R[1, 1], R[1, 2], R[2, 2], R[3, 3])
     xp, Pp = k.predict(x, P, 0.01, 1.0, 4.0, 1e-8)
     ref = k.odom_gyro(xp, Pp, z, R, math.inf, math.inf)
-    got = k.predict_odom_gyro(x, P, 0.01, 1.0, 4.0, 1e-8, z, R, math.inf, math.inf)
+    got = k.step_odom_gyro(x, P, 0.01, 1.0, 4.0, 1e-8, *args, math.inf, math.inf, 0.005)
+    # the fused path is written out with H's zeros left out: the same formulas, another
+    # summation order
     assert got[0] == ref[0] == k.OG_BOTH
+    assert got[1] == pytest.approx(ref[1], rel=1e-12)
+    np.testing.assert_allclose(got[2], ref[2], rtol=RTOL, atol=ATOL)
+    np.testing.assert_allclose(got[3], ref[3], rtol=1e-11, atol=ATOL)
+    assert np.array_equal(got[3], got[3].T)
+    pose, vel, C = k.pose_output(got[2], got[3], 0.005, 1.0, 4.0)  # Ekf.output's floats
+    np.testing.assert_array_equal(got[4], np.concatenate([pose, vel, C.ravel()]))
+    # dt <= 0: no prediction; out_dt <= 0: no estimate
+    same = k.step_odom_gyro(x, P, 0.0, 1.0, 4.0, 1e-8, *args, math.inf, math.inf, -1.0)
+    np.testing.assert_allclose(same[2], k.odom_gyro(x, P, z, R, math.inf, math.inf)[2],
+                               rtol=RTOL, atol=ATOL)
+    assert same[4].shape == (0,)
+
+
+@pytest.mark.parametrize("gates,code", [((math.inf, 1e-6), k.OG_ODOM),
+                                        ((1e-6, math.inf), k.OG_GYRO),
+                                        ((1e-6, 1e-6), k.OG_GATED)])
+def test_step_odom_gyro_one_block_or_none_as_odom_gyro(state: tuple, gates: tuple,
+                                                       code: int) -> None:
+    x, P = state
+    R = np.diag([1e-4, 2e-4, 3e-4, 1e-6])
+    z = odom_H(x)[0] + np.array([0.01, -0.02, 0.005, 0.03])
+    args = (*z, R[0, 0], 0.0, 0.0, R[1, 1], 0.0, R[2, 2], R[3, 3])
+    got = k.step_odom_gyro(x, P, 0.0, 1.0, 4.0, 1e-8, *args, *gates, -1.0)
+    ref = k.odom_gyro(x, P, z, R, *gates)
+    assert got[0] == ref[0] == code
     np.testing.assert_array_equal(got[2], ref[2])
     np.testing.assert_array_equal(got[3], ref[3])
-    # dt <= 0: no prediction
-    same = k.predict_odom_gyro(x, P, 0.0, 1.0, 4.0, 1e-8, z, R, math.inf, math.inf)
-    np.testing.assert_array_equal(same[2], k.odom_gyro(x, P, z, R, math.inf, math.inf)[2])
+
+
+def test_the_estimate_computed_ahead_equals_output() -> None:
+    """Ekf.output(t) after an update that computed the estimate at t ahead returns the
+    same floats as computing it then, and a later update invalidates it."""
+    from mwomr_hil.estimation.ekf import Ekf, EkfConfig, _og_meas
+
+    def run(ahead: bool) -> list[np.ndarray]:
+        e = Ekf(EkfConfig())
+        e.initialise(0, (0.1, 0.2, 0.3))
+        outs = []
+        for i in range(1, 6):
+            t = i * 10_000_000
+            z, R = _og_meas([0.1, 0.02, 0.05], [[1e-4, 0, 0], [0, 1e-4, 0], [0, 0, 1e-4]],
+                            0.05 + 1e-3 * i, 1e-6)
+            e._submit("odom_gyro", t - 5_000_000, z, R, (0, 1, 2), 1.0, "odom", 1.0, "gyro",
+                      out_t=t if ahead else None)
+            assert (e._ahead is not None and e._ahead[0] == t) == ahead
+            outs.append(np.concatenate([np.ravel(a) for a in e.output(t)]))
+        e.update_gyro(60_000_000, 0.05, 1e-6)  # a new state: the cached estimate is stale
+        outs.append(np.concatenate([np.ravel(a) for a in e.output(50_000_000)]))
+        return outs
+
+    for a, b in zip(run(True), run(False)):
+        np.testing.assert_array_equal(a, b)
 
 
 # ---------------------------------------------------------------- scan fit
@@ -252,7 +304,7 @@ def test_no_kernel_compiles_after_warm_up() -> None:
     k.warm_up()
     dispatchers = {n: getattr(k, n) for n in dir(k) if hasattr(getattr(k, n), "signatures")}
     before = {n: len(d.signatures) for n, d in dispatchers.items()}
-    assert before["predict_odom_gyro"] >= 1 and before["associate_moments"] >= 1
+    assert before["step_odom_gyro"] >= 1 and before["associate_moments"] >= 1
 
     suite = SensorSuite.from_config({}, seed=2)
     twin = Twin(pose0=(1.0, 1.0, 0.2))

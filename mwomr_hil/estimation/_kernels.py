@@ -26,7 +26,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["predict", "pose_output", "innovate", "correct", "odom_gyro", "predict_odom_gyro",
+__all__ = ["predict", "pose_output", "innovate", "correct", "odom_gyro", "step_odom_gyro",
            "associate_moments",
            "refresh_moments", "final_moments", "warm_up",
            "OG_BOTH", "OG_ODOM", "OG_GYRO", "OG_GATED", "OG_INVALID"]
@@ -262,13 +262,151 @@ def odom_gyro(x, P, z, R, gate, gate2):  # pragma: no cover
 
 
 @njit(**_opts)
-def predict_odom_gyro(x, P, dt, qa, qw, qb, z, R, gate, gate2):  # pragma: no cover
-    """:func:`predict` over ``dt`` (none if ``dt <= 0``), then :func:`odom_gyro`: one call
-    for the update of every control step. ``(outcome, d2_odom, x', P')``; x', P' are the
-    predicted state unless fused."""
+def step_odom_gyro(x, P, dt, qa, qw, qb, z0, z1, z2, zg, r00, r01, r02, r11, r12, r22, rg,
+                   gate, gate2, out_dt):  # pragma: no cover
+    """Every control step's update in one call: :func:`predict` over ``dt`` (none if
+    ``dt <= 0``), :func:`odom_gyro` with ``z = (z0, z1, z2, zg)`` and ``R =
+    blockdiag([[r00, r01, r02], [r01, r11, r12], [r02, r12, r22]], rg)``, and, if
+    ``out_dt > 0``, the step's estimate :func:`pose_output` ``out_dt`` after the
+    measurement, flat: ``(pose 3, velocity 3, pose covariance 9)``.
+
+    Returns ``(outcome, d2_odom, x', P', estimate)``; x', P' are the predicted state unless
+    fused; the estimate is empty if ``out_dt <= 0``.
+
+    The usual outcome (both blocks pass their gates) is written out for the 7 states and 4
+    rows with H's zeros left out (H has nonzeros in columns 2-6 only): the same formulas as
+    :func:`odom_gyro` (the marginal gates, ``S^-1`` by Cholesky, ``K = P H^T S^-1``, the
+    Joseph form), in fewer operations and temporaries. Floats, not arrays, for z and R. (In
+    a node process that has just woken up, its caches taken by the other processes, every
+    array built and every line of code run costs main-memory reads: this path was 3-4x its
+    in-process time there.)"""
     if dt > 0.0:
         x, P = predict(x, P, dt, qa, qw, qb)
-    return odom_gyro(x, P, z, R, gate, gate2)
+    th, vx, vy, w, b = x[2], x[3], x[4], x[5], x[6]
+    c, s = math.cos(th), math.sin(th)
+    vxb = c * vx + s * vy
+    vyb = -s * vx + c * vy
+    # H rows: [0, 0, vyb, c, s, 0, 0], [0, 0, -vxb, -s, c, 0, 0], e5, e5 + e6
+    h = np.empty((4, 5))  # H[:, 2:7]
+    h[0, 0], h[0, 1], h[0, 2], h[0, 3], h[0, 4] = vyb, c, s, 0.0, 0.0
+    h[1, 0], h[1, 1], h[1, 2], h[1, 3], h[1, 4] = -vxb, -s, c, 0.0, 0.0
+    h[2, 0], h[2, 1], h[2, 2], h[2, 3], h[2, 4] = 0.0, 0.0, 0.0, 1.0, 0.0
+    h[3, 0], h[3, 1], h[3, 2], h[3, 3], h[3, 4] = 0.0, 0.0, 0.0, 1.0, 1.0
+    nu = np.empty(4)
+    nu[0] = z0 - vxb
+    nu[1] = z1 - vyb
+    nu[2] = z2 - w
+    nu[3] = zg - w - b
+    PHt = np.empty((7, 4))
+    for i in range(7):
+        for a in range(4):
+            t = 0.0
+            for j in range(5):
+                t += P[i, j + 2] * h[a, j]
+            PHt[i, a] = t
+    S = np.empty((4, 4))
+    for a in range(4):
+        for bb in range(a, 4):
+            t = 0.0
+            for j in range(5):
+                t += h[a, j] * PHt[j + 2, bb]
+            S[a, bb] = t
+    S[0, 0] += r00
+    S[0, 1] += r01
+    S[0, 2] += r02
+    S[1, 1] += r11
+    S[1, 2] += r12
+    S[2, 2] += r22
+    S[3, 3] += rg
+    for a in range(4):
+        for bb in range(a):
+            S[a, bb] = S[bb, a]
+    # the odometry block's gate: S_oo^-1 by Cholesky (the first three rows of S's factor)
+    Si, ok = _inv_spd(S)
+    So, ok_o3 = _inv_spd(S[0:3, 0:3])
+    if not ok_o3 or not S[3, 3] > 0.0:
+        return OG_INVALID, math.nan, x, P, np.empty(0)
+    d2 = 0.0
+    for a in range(3):
+        for bb in range(3):
+            d2 += nu[a] * So[a, bb] * nu[bb]
+    d2g = nu[3] * nu[3] / S[3, 3]
+    if not (math.isfinite(d2) and math.isfinite(d2g)):
+        return OG_INVALID, d2, x, P, np.empty(0)
+    if not (d2 <= gate and d2g <= gate2 and ok):  # one block alone, or none: the general way
+        R = np.zeros((4, 4))
+        R[0, 0], R[0, 1], R[0, 2] = r00, r01, r02
+        R[1, 0], R[1, 1], R[1, 2] = r01, r11, r12
+        R[2, 0], R[2, 1], R[2, 2] = r02, r12, r22
+        R[3, 3] = rg
+        z = np.empty(4)
+        z[0], z[1], z[2], z[3] = z0, z1, z2, zg
+        code, d2, xn, Pn = odom_gyro(x, P, z, R, gate, gate2)
+    else:
+        code = OG_BOTH
+        K = np.empty((7, 4))  # P H^T S^-1
+        xn = x.copy()
+        for i in range(7):
+            for bb in range(4):
+                t = 0.0
+                for a in range(4):
+                    t += PHt[i, a] * Si[a, bb]
+                K[i, bb] = t
+            t = 0.0
+            for a in range(4):
+                t += K[i, a] * nu[a]
+            xn[i] += t
+        A = np.empty((7, 5))  # columns 2-6 of I - K H (the others are the identity's)
+        for i in range(7):
+            for j in range(5):
+                t = 1.0 if i == j + 2 else 0.0
+                for a in range(4):
+                    t -= K[i, a] * h[a, j]
+                A[i, j] = t
+        B = np.empty((7, 7))  # (I - K H) P
+        for i in range(7):
+            for j in range(7):
+                t = P[i, j] if i < 2 else 0.0
+                for q in range(5):
+                    t += A[i, q] * P[q + 2, j]
+                B[i, j] = t
+        KR = np.empty((7, 4))
+        for i in range(7):
+            KR[i, 0] = K[i, 0] * r00 + K[i, 1] * r01 + K[i, 2] * r02
+            KR[i, 1] = K[i, 0] * r01 + K[i, 1] * r11 + K[i, 2] * r12
+            KR[i, 2] = K[i, 0] * r02 + K[i, 1] * r12 + K[i, 2] * r22
+            KR[i, 3] = K[i, 3] * rg
+        Pn = np.empty((7, 7))  # B (I - K H)^T + K R K^T, symmetrised
+        C = np.empty((7, 7))
+        for i in range(7):
+            for j in range(7):
+                t = B[i, j] if j < 2 else 0.0
+                for q in range(5):
+                    t += B[i, q + 2] * A[j, q]
+                for a in range(4):
+                    t += KR[i, a] * K[j, a]
+                C[i, j] = t
+        for i in range(7):
+            for j in range(i, 7):
+                v = 0.5 * (C[i, j] + C[j, i])
+                Pn[i, j] = v
+                Pn[j, i] = v
+    if not out_dt > 0.0:
+        return code, d2, xn, Pn, np.empty(0)
+    est = np.empty(15)
+    d3 = out_dt * out_dt * out_dt / 3.0
+    for i in range(3):  # pose_output's floats
+        est[i] = xn[i] + out_dt * xn[i + 3]
+        est[i + 3] = xn[i + 3]
+        for j in range(i, 3):
+            v = (Pn[i, j] + out_dt * Pn[i + 3, j]) + out_dt * (Pn[i, j + 3]
+                                                              + out_dt * Pn[i + 3, j + 3])
+            est[6 + 3 * i + j] = v
+            est[6 + 3 * j + i] = v
+    est[6] += qa * d3
+    est[10] += qa * d3
+    est[14] += qw * d3
+    return code, d2, xn, Pn, est
 
 
 # ------------------------------------------------------------------ scan fit (lidar_loc)
@@ -419,7 +557,9 @@ def warm_up() -> None:
     xn, Pn = predict(x, P, 0.01, 1.0, 4.0, 1e-8)
     pose_output(xn, Pn, 0.01, 1.0, 4.0)
     odom_gyro(xn, Pn, np.zeros(4), np.eye(4), 1.0, 1.0)
-    predict_odom_gyro(xn, Pn, 0.01, 1.0, 4.0, 1e-8, np.zeros(4), np.eye(4), 1.0, 1.0)
+    for out_dt in (0.005, -1.0):
+        step_odom_gyro(xn, Pn, 0.01, 1.0, 4.0, 1e-8, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0,
+                       0.0, 1.0, 1.0, 1.0, 1.0, out_dt)
     H = np.zeros((3, 7))
     H[0, 0] = H[1, 1] = H[2, 2] = 1.0
     PHt, Si, _, _ = innovate(Pn, H, np.eye(3), np.zeros(3))

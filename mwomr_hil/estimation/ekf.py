@@ -225,12 +225,30 @@ _OG_RESULT = (_og_result("accepted", ("accepted", "accepted")),
               _og_result("invalid", ("invalid", "invalid")))
 
 
+def _og_meas(z: Sequence[float], R: Sequence[Sequence[float]], rate: float, var: float
+             ) -> tuple[Any, Any]:
+    """An odom_gyro measurement's z and R as :class:`_Meas` keeps them: for all three
+    odometry rows, floats (the compiled step update takes them so); else z + [rate] and the
+    block-diagonal array."""
+    n = len(z)
+    if n == 3:
+        (a, b, c), (_, e, f), (_, _, i) = R
+        return (z[0], z[1], z[2], rate), (a, b, c, e, f, i, var)
+    Rf = np.zeros((n + 1, n + 1))
+    Rf[:n, :n] = R
+    Rf[n, n] = var
+    return list(z) + [rate], Rf
+
+
 @dataclass(slots=True)
 class _Meas:
     t_ns: int
     kind: str  # "odom", "gyro", "pose"
-    z: np.ndarray | list[float]  # odom_gyro: a list (its update works in floats)
-    R: np.ndarray
+    #: odom_gyro of all three odometry rows: ``(z0, z1, z2, z_gyro)`` and R as
+    #: ``(r00, r01, r02, r11, r12, r22, r_gyro)`` (floats for the kernel: _og_meas); of
+    #: fewer rows: a list and the (n+1) x (n+1) array
+    z: np.ndarray | list[float] | tuple[float, ...]
+    R: np.ndarray | tuple[float, ...]
     rows: tuple[int, ...]  # selected rows of the full measurement
     gate: float  # threshold on d^2 (odom_gyro: of the odometry block)
     seq: int = 0  # arrival order, tie-breaker for equal stamps
@@ -278,6 +296,9 @@ class Ekf:
         self._q = (float(c.accel_noise) ** 2, float(c.angular_accel_noise) ** 2,
                    float(c.gyro_bias_walk) ** 2)
         kern.warm_up()  # compile or load the kernels now, not at the first trial step
+        #: the estimate the last step update computed ahead (_submit's out_t): (stamp, the
+        #: state it is of, (pose, velocity, pose covariance)); see output()
+        self._ahead: tuple[int, np.ndarray, tuple[np.ndarray, ...]] | None = None
 
     # ---------------------------------------------------------------- lifecycle
     @property
@@ -330,6 +351,9 @@ class Ekf:
         ``pose``, ``velocity`` and ``covariance[0:3, 0:3]``, with the covariance propagated by
         the pose block of F alone (:func:`mwomr_hil.estimation._kernels.pose_output`)."""
         x, P, t = self.x, self.P, self.t_ns
+        a = self._ahead
+        if a is not None and a[0] == t_ns and a[1] is x:  # computed with the update
+            return a[2]
         if t is None or t_ns <= t:
             e = self.estimate(t_ns)
             return e.pose, e.velocity, e.covariance[0:3, 0:3].copy()
@@ -387,11 +411,8 @@ class Ekf:
             return self._invalid("gyro", "non_finite")
         if not v > 0.0:
             return self._invalid("gyro", "covariance_not_positive_definite")
-        n = len(rows)
-        Rf = np.zeros((n + 1, n + 1))
-        Rf[:n, :n] = Rs
-        Rf[n, n] = v
-        return self._submit("odom_gyro", t, zs + [g], Rf, rows, gate_probability,
+        z, Rf = _og_meas(zs, Rs, g, v)
+        return self._submit("odom_gyro", t, z, Rf, rows, gate_probability,
                             "odom", gyro_gate_probability, "gyro")
 
     def update_pose(self, t_ns: int, pose: Sequence[float], cov: Any,
@@ -460,14 +481,17 @@ class Ekf:
             return self._invalid(source, "covariance_not_positive_definite")
         return t_ns, zs, Rs, rows
 
-    def _submit(self, kind: str, t_ns: int, z: np.ndarray | list[float], R: np.ndarray,
+    def _submit(self, kind: str, t_ns: int, z: Any, R: Any,
                 rows: tuple[int, ...], p_gate: float, source: str,
-                p_gate2: float = 1.0, source2: str = "") -> UpdateResult:
+                p_gate2: float = 1.0, source2: str = "", out_t: int | None = None
+                ) -> UpdateResult:
         """A validated measurement (finite, right shapes, R symmetric positive definite):
         stamp checks, then apply now, replay, or drop as late. The front end
         (:class:`~mwomr_hil.estimation.estimator.EkfEstimator`) calls this directly with
         measurements it built itself. ``odom_gyro``: ``source2``/``p_gate2`` are the gyro
-        row's (the last row of z and R), and z is a list of floats."""
+        row's (the last row of z and R; their form: :func:`_og_meas`). ``out_t``: the stamp
+        the next :meth:`output` will ask for (the step's), computed with an in-order
+        odometry + gyro update in the same compiled call."""
         if self.t_ns is None:
             return self._invalid(source, "not_initialised")
         srcs = (source, source2) if source2 else (source,)
@@ -497,7 +521,7 @@ class Ekf:
             return res
         for src in srcs:
             stamps[src] = t_ns
-        res = self._apply(m)
+        res = self._apply(m, out_t)
         self._record(m, res.status)
         self._count(res, srcs)
         return res
@@ -510,17 +534,23 @@ class Ekf:
             for src, st in zip(srcs, res.parts or (res.status, res.status)):
                 c[_key(src, st)] += 1
 
-    def _apply(self, m: _Meas) -> UpdateResult:
-        """Predict to m's stamp and apply it (gated)."""
+    def _apply(self, m: _Meas, out_t: int | None = None) -> UpdateResult:
+        """Predict to m's stamp and apply it (gated); ``out_t``: see :meth:`_submit`."""
         t = self.t_ns
         assert t is not None
         if m.kind == "odom_gyro" and len(m.rows) == 3:  # every step's: one compiled call
             qa, qw, qb = self._q
-            code, d2o, self.x, self.P = kern.predict_odom_gyro(
-                self.x, self.P, (m.t_ns - t) * 1e-9, qa, qw, qb, np.asarray(m.z, dtype=float),
-                m.R, m.gate, m.gate2)
-            if m.t_ns > t:
-                self.t_ns = int(m.t_ns)
+            z0, z1, z2, zg = m.z
+            r00, r01, r02, r11, r12, r22, rg = m.R
+            t1 = m.t_ns if m.t_ns > t else t
+            out_dt = (out_t - t1) * 1e-9 if out_t is not None else -1.0
+            code, d2o, x, self.P, est = kern.step_odom_gyro(
+                self.x, self.P, (m.t_ns - t) * 1e-9, qa, qw, qb, z0, z1, z2, zg, r00, r01,
+                r02, r11, r12, r22, rg, m.gate, m.gate2, out_dt)
+            self.x = x
+            self.t_ns = t1
+            if out_dt > 0.0:  # what output(out_t) computes, the same floats
+                self._ahead = (out_t, x, (est[0:3], est[3:6], est[6:15].reshape(3, 3)))
             return _OG_RESULT[code](d2o, m.gate)
         if m.t_ns > t:  # predict to its stamp
             self.x, self.P = self._propagate(self.x, self.P, m.t_ns - t)
@@ -584,7 +614,7 @@ class Ekf:
         Gates are marginal, per block: ``d2_odom = nu_o^T S_oo^-1 nu_o`` and
         ``d2_gyro = nu_g^2 / S_gg``; the blocks that pass are fused in one correction. For a
         subset of the odometry rows; the usual case, all three, is one compiled call in
-        :meth:`_apply` (:func:`mwomr_hil.estimation._kernels.predict_odom_gyro`)."""
+        :meth:`_apply` (:func:`mwomr_hil.estimation._kernels.step_odom_gyro`)."""
         no = len(m.rows)
         R = m.R
         rows = list(m.rows)

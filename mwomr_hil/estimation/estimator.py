@@ -61,7 +61,7 @@ from ..model.kinematics import global_to_wheel
 from ..model.params import PAPER, RobotParams
 from ..plant.sensors import (RoomMap, SensorConfigError, _as_mapping, _dataclass_from,
                              _unknown_keys)
-from .ekf import ODOM_ROWS, POSE_ROWS, Ekf, EkfConfig, Estimate, UpdateResult
+from .ekf import ODOM_ROWS, POSE_ROWS, Ekf, EkfConfig, Estimate, UpdateResult, _og_meas
 from .lidar_loc import LidarLocalizer, LocalizerConfig, ScanFit
 
 __all__ = ["OdomFusion", "GyroFusion", "LidarFusion", "EstimatorConfig", "EkfEstimator",
@@ -551,7 +551,7 @@ class EkfEstimator:
         # built here from validated, finite speeds: R = J diag(var > 0) J^T is positive
         # definite (J has rank 3), so the filter's own input checks can be skipped
         z, R = self._fused_rows(z, R)
-        return self._ready("odom", stamp, z, R)
+        return self._ready("odom", stamp, z, R, t_ns)
 
     def _fused_rows(self, z: list[float], R: list[list[float]]
                     ) -> tuple[list[float], list[list[float]]]:
@@ -562,10 +562,12 @@ class EkfEstimator:
         return [z[i] for i in rows], [[R[i][j] for j in rows] for i in rows]
 
     # ---------------------------------------------------------------- odometry + gyro
-    def _ready(self, kind: str, stamp: int, z: Any, R: Any) -> bool:
+    def _ready(self, kind: str, stamp: int, z: Any, R: Any, out_t: int | None = None) -> bool:
         """A validated odometry (z, R lists) or gyro (rate, variance) measurement: fused with
         the waiting partner of the same stamp in one update, else held for it (if the other
-        sensor is on), else submitted alone. True if fused or held."""
+        sensor is on), else submitted alone. True if fused or held. ``out_t``: the stamp of
+        the sample it came from, where the step's estimate will be asked for (the fused
+        update computes it in the same compiled call: Ekf._submit)."""
         if kind == "gyro":
             self._last_gyro = (stamp, z, R)
         p = self._pending
@@ -576,7 +578,7 @@ class EkfEstimator:
                 fused = self._odom_decision(stamp, odom, gyro)
                 if fused is None:
                     return self._submit_one(("gyro", stamp, gyro[0], gyro[1]))
-                return self._submit_odom_gyro(stamp, fused, gyro)
+                return self._submit_odom_gyro(stamp, fused, gyro, out_t)
             self._submit_one(p)
         other = self.cfg.gyro if kind == "odom" else self.cfg.odom
         if other.enabled:
@@ -645,17 +647,11 @@ class EkfEstimator:
                                 self.cfg.gyro.gate_probability, "gyro").accepted
 
     def _submit_odom_gyro(self, stamp: int, odom: tuple[list, list],
-                          gyro: tuple[float, float]) -> bool:
-        z, R = odom
-        if len(z) == 3:  # R = blockdiag(R_odom, r_g), from a flat tuple (the cheapest array)
-            (a, b, c), (d, e, f), (g, h, i) = R
-            Rf = np.array((a, b, c, 0.0, d, e, f, 0.0, g, h, i, 0.0, 0.0, 0.0, 0.0,
-                           gyro[1])).reshape(4, 4)
-        else:
-            Rf = np.array([row + [0.0] for row in R] + [[0.0] * len(z) + [gyro[1]]])
-        return self.ekf._submit("odom_gyro", stamp, z + [gyro[0]], Rf,
-                                self._odom_rows, self.cfg.odom.gate_probability, "odom",
-                                self.cfg.gyro.gate_probability, "gyro").accepted
+                          gyro: tuple[float, float], out_t: int | None = None) -> bool:
+        z, R = _og_meas(odom[0], odom[1], gyro[0], gyro[1])
+        return self.ekf._submit("odom_gyro", stamp, z, R, self._odom_rows,
+                                self.cfg.odom.gate_probability, "odom",
+                                self.cfg.gyro.gate_probability, "gyro", out_t).accepted
 
     def _odom_from_speeds(self, w: list[float], var: list[float]
                           ) -> tuple[list[float], list[list[float]]]:
@@ -703,7 +699,7 @@ class EkfEstimator:
         # the rate at the middle of the sample period; the first sample after the filter's
         # start, at its start (the twin's first gyro sample is the instantaneous rate)
         stamp = max(t_ns - self.gyro_delay_ns, self._t0)
-        return self._ready("gyro", stamp, g, self._gyro_var)
+        return self._ready("gyro", stamp, g, self._gyro_var, t_ns)
 
     # ---------------------------------------------------------------- lidar
     def on_scan(self, t_ns: int, scan: Any) -> bool:
