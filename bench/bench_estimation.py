@@ -29,8 +29,15 @@ wall time and medians measure the neighbours as much as the code.
   messages it needs), and EKF vs pass-through (ideal sensors: what estimation with the
   sensor models adds, the twin's sensor simulation and the extra messages included).
 
+* ``--cold``: each sample's cost in the estimator, EKF and odometry, with the caches warm
+  (samples back to back) and cold (an 8 MB array written between samples, as the other
+  processes of a lockstep run do to an estimator node between two messages). Inside a node
+  the EKF's code ran at 3-4x its in-process time; the cold figures are what predicts that
+  (docs/performance.md 5f), and they show what a change buys there without the noise of a
+  distributed run.
+
 Usage: ``.venv/bin/python bench/bench_estimation.py [--repeats 5] [--duration 60]
-[--distributed] [--dist-duration 20]``.
+[--distributed] [--dist-duration 20] [--cold]``.
 """
 
 from __future__ import annotations
@@ -131,6 +138,42 @@ def replay(tr: TrialSpec, steps: list[list[Any]], cls: Any = EkfPlugin) -> tuple
     return on_path, deferred
 
 
+def per_sample(tr: TrialSpec, steps: list[list[Any]], cls: Any, cold: bool,
+               repeats: int) -> dict[str, float]:
+    """Wall time [us] per control step that each kind of sample (encoders, IMU, scan) and
+    the end of the step take in a fresh estimator (``cls.from_trial``), fed in the nodes'
+    order; with ``cold``, an 8 MB array is written before each sample (evicting the caches,
+    as the other processes do between an estimator node's messages). Minimum over
+    ``repeats`` runs."""
+    pc = time.perf_counter_ns
+    buf = np.zeros(1 << 20)
+    period = tr.control_period_ns
+    best: dict[str, float] = {}
+    for _ in range(repeats):
+        est = cls.from_trial(tr)
+        after = getattr(est, "after_step", lambda: None)
+        acc = {"encoders": 0, "imu": 0, "lidar": 0, "end of step": 0}
+        for k, step in enumerate(steps):
+            for s in step:
+                key = "lidar" if hasattr(s, "ranges") else "imu" if hasattr(s, "gyro_z") \
+                    else "encoders"
+                if cold:
+                    buf[::16] += 1.0
+                t0 = pc()
+                est.update(s)
+                acc[key] += pc() - t0
+            if cold:
+                buf[::16] += 1.0
+            t0 = pc()
+            est.end_of_step(k * period)
+            after()
+            acc["end of step"] += pc() - t0
+        for key, v in acc.items():
+            us = v / len(steps) / 1e3
+            best[key] = min(best.get(key, math.inf), us)
+    return best
+
+
 def min_time(fn: Callable[[], Any], n: int) -> float:
     ts = []
     for _ in range(n):
@@ -198,6 +241,8 @@ def main() -> int:
     ap.add_argument("--rt-priority", type=int, default=0, metavar="N",
                     help="distributed runs with every process under SCHED_FIFO at priority N "
                          "(`mwomr-hil run --rt-priority N`)")
+    ap.add_argument("--cold", action="store_true",
+                    help="also time each sample in the estimators with the caches cold")
     args = ap.parse_args()
     tr = trial(args.duration)
     n = tr.n_steps
@@ -263,6 +308,15 @@ def main() -> int:
     print(f"odometry estimator (dead reckoning)       {step_odo * us:7.1f} us/step "
           f"= {step_odo / step_truth:5.2f} x   (same stream; the EKF's total is "
           f"{(step_path + step_def) / step_odo:.1f} x it)")
+    if args.cold:
+        short = steps[:min(len(steps), 3000)]
+        print(f"per sample, wall time per control step [us], min of {args.repeats} "
+              f"({len(short)} steps): warm (back to back) / cold (8 MB written before each)")
+        for name, cls in (("EKF", EkfPlugin), ("odometry", OdometryEstimator)):
+            warm = per_sample(tr, short, cls, False, args.repeats)
+            cold = per_sample(tr, short, cls, True, args.repeats)
+            print(f"  {name:9s} " + ", ".join(f"{k} {warm[k]:.1f} / {cold[k]:.1f}"
+                                              for k in warm))
     if args.distributed:
         import tempfile
         with tempfile.TemporaryDirectory() as tmp:

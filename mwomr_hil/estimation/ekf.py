@@ -1,4 +1,5 @@
-"""Extended Kalman filter over pose, global velocity and gyro bias (pure numpy).
+"""Extended Kalman filter over pose, global velocity and gyro bias (numpy; the arithmetic
+compiled: :mod:`mwomr_hil.estimation._kernels`).
 
 State (global frame, spec section 1; theta continuous, never wrapped)::
 

@@ -1,4 +1,5 @@
-"""Lidar localisation against a known map: scan -> pose, by point-to-line ICP (pure numpy).
+"""Lidar localisation against a known map: scan -> pose, by point-to-line ICP (numpy; the
+per-point association and moments compiled: :mod:`mwomr_hil.estimation._kernels`).
 
 Given a 2D scan and a prior pose (the odometry/EKF prediction at the scan's stamp), find the
 pose ``[x, y, theta]`` (spec section 1 frames: theta is the yaw of x_b) that puts the scan
