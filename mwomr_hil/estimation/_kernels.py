@@ -26,9 +26,9 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["predict", "pose_output", "innovate", "correct", "odom_gyro", "step_odom_gyro",
-           "associate_moments",
-           "refresh_moments", "final_moments", "warm_up",
+__all__ = ["predict", "pose_output", "innovate", "correct", "odom_gyro", "step_odom_gyro", "pose_fix",
+           "scan_points", "associate_moments",
+           "refresh_moments", "final_moments", "fit_scan", "warm_up",
            "OG_BOTH", "OG_ODOM", "OG_GYRO", "OG_GATED", "OG_INVALID"]
 
 #: :func:`odom_gyro`'s outcome: both blocks fused, the odometry block alone, the gyro row
@@ -409,7 +409,61 @@ def step_odom_gyro(x, P, dt, qa, qw, qb, z0, z1, z2, zg, r00, r01, r02, r11, r12
     return code, d2, xn, Pn, est
 
 
+@njit(**_opts)
+def pose_fix(x, P, nu0, nu1, nu2, R, gate):  # pragma: no cover
+    """A lidar fix of all three pose components (``H = [I3, 0]``): innovation ``nu`` (the
+    heading's wrapped by the caller), gated on ``d^2 = nu^T S^-1 nu`` against ``gate``,
+    then :func:`correct`. Returns ``(outcome, d2, x', P')``: outcome 0 fused, 1 gated (x, P
+    returned), 2 invalid (S not positive definite, d^2 not finite)."""
+    H = np.zeros((3, 7))
+    H[0, 0] = H[1, 1] = H[2, 2] = 1.0
+    nu = np.empty(3)
+    nu[0], nu[1], nu[2] = nu0, nu1, nu2
+    PHt, Si, d2, ok = innovate(P, H, R, nu)
+    if not ok:
+        return 2, d2, x, P
+    if d2 > gate:
+        return 1, d2, x, P
+    xn, Pn = correct(x, P, H, R, nu, PHt, Si)
+    return 0, d2, xn, Pn
+
+
 # ------------------------------------------------------------------ scan fit (lidar_loc)
+
+@njit(**_opts)
+def scan_points(r, cb, sb, rmin, rmax, mx, my, vx, vy, w, period, cw):  # pragma: no cover
+    """The valid beams of a scan as body-frame points ``(bx, by)`` and the number of invalid
+    beams (lidar_loc.scan_to_body_points, which documents the de-skew): a beam is valid if
+    its range is finite and within ``[rmin, rmax]``; point ``m + r (cos, sin)`` of its
+    bearing (``cb``, ``sb``); with ``period > 0`` moved to the stamp's body frame by the
+    motion ``(vx, vy, w)`` over its time offset ``dt = (p - (n - 1)) period / n``, p its time
+    position (``i``, or ``(n - i) mod n`` for a clockwise sweep)."""
+    n = r.shape[0]
+    cnt = 0
+    for i in range(n):
+        ri = r[i]
+        if math.isfinite(ri) and ri >= rmin and ri <= rmax:
+            cnt += 1
+    bx = np.empty(cnt)
+    by = np.empty(cnt)
+    k = 0
+    for i in range(n):
+        ri = r[i]
+        if not (math.isfinite(ri) and ri >= rmin and ri <= rmax):
+            continue
+        px = mx + ri * cb[i]
+        py = my + ri * sb[i]
+        if period > 0.0:
+            pos = (n - i) % n if cw else i
+            dt = (pos - (n - 1)) * (period / n)
+            a = w * dt
+            ca, sa = math.cos(a), math.sin(a)
+            px, py = ca * px - sa * py + vx * dt, sa * px + ca * py + vy * dt
+        bx[k] = px
+        by[k] = py
+        k += 1
+    return bx, by, n - cnt
+
 
 @njit(**_opts)
 def _nearest(px, py, seg):  # pragma: no cover
@@ -543,6 +597,140 @@ def final_moments(x, y, th, bx, by, seg, nrm, gate, h):  # pragma: no cover
     return m, _moments(M, ones), _moments(M, _huber(np.abs(r), inl, h))
 
 
+@njit(**_opts)
+def _solve3(H00, H01, H02, H11, H12, H22, g0, g1, g2):  # pragma: no cover
+    """``H^-1 g`` of a symmetric 3x3 by its adjugate; ``ok`` False if singular."""
+    A, B, C = H11 * H22 - H12 * H12, H02 * H12 - H01 * H22, H01 * H12 - H02 * H11
+    det = H00 * A + H01 * B + H02 * C
+    if not (det != 0.0 and math.isfinite(det)):
+        return 0.0, 0.0, 0.0, False
+    E, F, I = H00 * H22 - H02 * H02, H01 * H02 - H00 * H12, H00 * H11 - H01 * H01  # noqa: E741
+    r = 1.0 / det
+    return ((A * g0 + B * g1 + C * g2) * r, (B * g0 + E * g1 + F * g2) * r,
+            (C * g0 + F * g1 + I * g2) * r, True)
+
+
+@njit(**_opts)
+def _min_eig3(a, b, c, e, f, i):  # pragma: no cover
+    """Smallest eigenvalue of the symmetric ``[[a, b, c], [b, e, f], [c, f, i]]`` (closed
+    form: O. K. Smith, "Eigenvalues of a symmetric 3 x 3 matrix", CACM 4(4), 1961)."""
+    p1 = b * b + c * c + f * f
+    q = (a + e + i) / 3.0
+    if p1 == 0.0:  # diagonal
+        return min(a, min(e, i))
+    a0, e0, i0 = a - q, e - q, i - q
+    p2 = a0 * a0 + e0 * e0 + i0 * i0 + 2.0 * p1
+    p = math.sqrt(p2 / 6.0)
+    det = (a0 * (e0 * i0 - f * f) - b * (b * i0 - f * c) + c * (b * f - e0 * c)) / (p * p * p)
+    r = min(1.0, max(-1.0, det / 2.0))
+    phi = math.acos(r) / 3.0
+    return q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+
+
+@njit(**_opts)
+def _normal(mo, ct, st):  # pragma: no cover
+    """The Gauss-Newton normal matrix ``sum w J J^T`` (its upper triangle H00, H01, H02,
+    H11, H12, H22) from the moments at heading (cos, sin): ``J = T M`` with
+    ``T = [e_x; e_y; (0, 0, -sin th, cos th, 0)]``."""
+    h02 = -st * mo[0, 2] + ct * mo[0, 3]
+    h12 = -st * mo[1, 2] + ct * mo[1, 3]
+    h22 = st * st * mo[2, 2] - 2.0 * st * ct * mo[2, 3] + ct * ct * mo[3, 3]
+    return mo[0, 0], mo[0, 1], h02, mo[1, 1], h12, h22
+
+
+#: fit_scan's outcomes: ran to the end (the caller judges its quality), too few associated
+#: points in an iteration, singular normal equations, no inliers at the solution
+FIT_DONE, FIT_TOO_FEW, FIT_SINGULAR, FIT_NO_INLIERS = 0, 1, 2, 3
+
+
+@njit(**_opts)
+def fit_scan(bx, by, seg, nrm, x, y, th, max_iterations, tol_xy, tol_theta, gate_max,
+             gate_min, gate_sigmas, huber, reassoc_xy, reassoc_theta, min_points,
+             sigma_floor, cov_scale):  # pragma: no cover
+    """The Gauss-Newton point-to-line ICP of lidar_loc.LidarLocalizer.fit_points, from the
+    prior ``(x, y, th)``, and the fit's figures (the caller applies the acceptance tests).
+
+    Per iteration: re-associate (:func:`associate_moments`) when the pose has moved more
+    than ``reassoc_xy`` / ``reassoc_theta`` since the last association (then the next gate
+    is ``clip(gate_sigmas 1.4826 MAD, gate_min, gate_max)``), else refresh the Huber
+    weights at the new pose (IRLS); one Gauss-Newton step in closed form from the moments
+    (residual ``r = n_x x + n_y y + cos th alpha + sin th gamma - k``); converged when the
+    step is below ``tol`` and the weights were taken within 10 tol of the pose. At the
+    solution: the final association with the last gate, the inliers' RMS residual, the
+    smallest eigenvalue of ``J^T J / m``, and the covariance
+    ``cov_scale max(rms, sigma_floor)^2 (sum w J J^T)^-1``.
+
+    Returns ``(outcome, x, y, th, iterations, converged, m, rms, information, cov, cov_ok)``
+    (``m``: associated points in the failing iteration for FIT_TOO_FEW, inliers at the
+    solution otherwise)."""
+    gate = gate_max
+    converged = False
+    it = 0
+    ax = ay = ath = math.inf  # pose of the last association
+    wx = wy = wth = math.inf  # pose of the last Huber weights
+    cov = np.full((3, 3), math.nan)
+    M = np.empty((5, 0))
+    inl = np.zeros(0, dtype=np.bool_)
+    mo = np.zeros((5, 5))
+    for it in range(1, max_iterations + 1):
+        if math.hypot(x - ax, y - ay) > reassoc_xy or abs(th - ath) > reassoc_theta:
+            m, mad, mo, M, inl = associate_moments(x, y, th, bx, by, seg, nrm, gate, huber)
+            if m < min_points:
+                return FIT_TOO_FEW, x, y, th, it, False, m, math.nan, 0.0, cov, False
+            gate = min(gate_max, max(gate_min, gate_sigmas * 1.4826 * mad))
+            ax, ay, ath = x, y, th
+            wx, wy, wth = x, y, th
+        elif x != wx or y != wy or th != wth:  # refresh the weights at the new pose
+            mo = refresh_moments(x, y, th, M, inl, huber)
+            wx, wy, wth = x, y, th
+        ct, st = math.cos(th), math.sin(th)
+        H00, H01, H02, H11, H12, H22 = _normal(mo, ct, st)
+        g0 = x * mo[0, 0] + y * mo[0, 1] + ct * mo[0, 2] + st * mo[0, 3] - mo[0, 4]
+        g1 = x * mo[0, 1] + y * mo[1, 1] + ct * mo[1, 2] + st * mo[1, 3] - mo[1, 4]
+        g2 = (x * H02 + y * H12 + (ct * ct - st * st) * mo[2, 3]
+              + st * ct * (mo[3, 3] - mo[2, 2]) + st * mo[2, 4] - ct * mo[3, 4])
+        d0, d1, d2, ok = _solve3(H00, H01, H02, H11, H12, H22, g0, g1, g2)
+        if not ok:
+            return FIT_SINGULAR, x, y, th, it, False, 0, math.nan, 0.0, cov, False
+        x -= d0  # delta = -H^-1 g
+        y -= d1
+        th -= d2
+        if math.hypot(d0, d1) < tol_xy and abs(d2) < tol_theta:
+            # converged with these weights; done if they were taken (nearly) here
+            if math.hypot(x - wx, y - wy) < 10.0 * tol_xy and abs(th - wth) < 10.0 * tol_theta:
+                converged = True
+                break
+    m, mi, mw = final_moments(x, y, th, bx, by, seg, nrm, gate, huber)
+    if m < 3:
+        return FIT_NO_INLIERS, x, y, th, it, converged, m, math.nan, 0.0, cov, False
+    ct, st = math.cos(th), math.sin(th)
+    v = np.array((x, y, ct, st, -1.0))
+    rr = 0.0  # sum r_i^2 over the inliers = v^T (sum M M^T) v
+    for i in range(5):
+        for j in range(5):
+            rr += v[i] * mi[i, j] * v[j]
+    rms = math.sqrt(max(rr, 0.0) / m)
+    a, b, c, e, f, i = _normal(mi, ct, st)
+    info = _min_eig3(a / m, b / m, c / m, e / m, f / m, i / m)  # of J^T J / m
+    if not math.isfinite(info):
+        info = 0.0
+    a, b, c, e, f, i = _normal(mw, ct, st)
+    A, B, C = e * i - f * f, c * f - b * i, b * f - c * e  # the adjugate of sum w J J^T
+    det = a * A + b * B + c * C
+    cov_ok = det != 0.0 and math.isfinite(det)
+    if cov_ok:
+        sd = max(rms, sigma_floor)
+        sc = cov_scale * sd * sd / det
+        E, F, I = a * i - c * c, b * c - a * f, a * e - b * b  # noqa: E741
+        cov[0, 0], cov[0, 1], cov[0, 2] = A * sc, B * sc, C * sc
+        cov[1, 0], cov[1, 1], cov[1, 2] = B * sc, E * sc, F * sc
+        cov[2, 0], cov[2, 1], cov[2, 2] = C * sc, F * sc, I * sc
+        for r in range(3):
+            for q in range(3):
+                cov_ok = cov_ok and math.isfinite(cov[r, q])
+    return FIT_DONE, x, y, th, it, converged, m, rms, info, cov, cov_ok
+
+
 _warm = False
 
 
@@ -564,10 +752,15 @@ def warm_up() -> None:
     H[0, 0] = H[1, 1] = H[2, 2] = 1.0
     PHt, Si, _, _ = innovate(Pn, H, np.eye(3), np.zeros(3))
     correct(xn, Pn, H, np.eye(3), np.zeros(3), PHt, Si)
+    pose_fix(xn, Pn, 0.0, 0.0, 0.0, np.eye(3), 1.0)
     seg = np.array([[0.0, 0.0, 1.0, 0.0, 1.0]])
     nrm = np.array([[0.0, 1.0, 0.0]])
     b = np.zeros(3)
+    for period in (0.0, 0.1):
+        scan_points(b + 1.0, b, b, 0.1, 10.0, 0.0, 0.0, 0.0, 0.0, 0.0, period, False)
     _, _, _, M, inl = associate_moments(0.0, 0.0, 0.0, b, b, seg, nrm, 1.0, 0.01)
     refresh_moments(0.0, 0.0, 0.0, M, inl, 0.01)
     final_moments(0.0, 0.0, 0.0, b, b, seg, nrm, 1.0, 0.01)
+    fit_scan(b, b, seg, nrm, 0.0, 0.0, 0.0, 2, 1e-5, 1e-5, 0.3, 0.03, 4.0, 0.015, 0.01,
+             0.01, 3, 0.002, 2.0)
     _warm = True

@@ -213,17 +213,11 @@ def _key(source: str, status: str) -> str:
     return f"{source}.{status}"
 
 
-def _og_result(status: str, parts: tuple[str, str]) -> Any:
-    return lambda d2o, gate: UpdateResult(status, d2o, gate, parts=parts)
-
-
-#: the UpdateResult of each outcome of _kernels.odom_gyro (OG_BOTH .. OG_INVALID), from
-#: (d2_odom, gate)
-_OG_RESULT = (_og_result("accepted", ("accepted", "accepted")),
-              _og_result("accepted", ("accepted", "gated")),
-              _og_result("accepted", ("gated", "accepted")),
-              _og_result("gated", ("gated", "gated")),
-              _og_result("invalid", ("invalid", "invalid")))
+#: UpdateResult's status and parts of each outcome of _kernels.odom_gyro (OG_BOTH ..
+#: OG_INVALID)
+_OG_RESULT = (("accepted", ("accepted", "accepted")), ("accepted", ("accepted", "gated")),
+              ("accepted", ("gated", "accepted")), ("gated", ("gated", "gated")),
+              ("invalid", ("invalid", "invalid")))
 
 
 def _og_meas(z: Sequence[float], R: Sequence[Sequence[float]], rate: float, var: float
@@ -420,6 +414,21 @@ class Ekf:
                     fuse: Sequence[str] = POSE_ROWS, gate_probability: float = 1.0,
                     source: str = "pose") -> UpdateResult:
         """Fuse a pose fix ``[x, y, theta]`` with covariance ``cov`` (3x3 or 3 variances)."""
+        if type(pose) is np.ndarray and pose.shape == (3,) and type(cov) is np.ndarray and \
+                cov.shape == (3, 3) and type(t_ns) is int and self.t_ns is not None and \
+                tuple(fuse) == POSE_ROWS:
+            # the front end's lidar fix (arrays: the fit's pose and covariance): the checks
+            # of _check in floats, without its general conversions
+            z = pose.astype(float).tolist()
+            (a, b, c), (b2, e, f), (c2, f2, i) = cov.astype(float).tolist()
+            if b == b2 and c == c2 and f == f2:
+                if not all(map(math.isfinite, (*z, a, b, c, e, f, i))):
+                    return self._invalid(source, "non_finite")
+                if not _positive_definite([[a, b, c], [b, e, f], [c, f, i]]):
+                    return self._invalid(source, "covariance_not_positive_definite")
+                return self._submit("pose", t_ns, (z[0], z[1], z[2]),
+                                    np.array(cov, dtype=float), (0, 1, 2),
+                                    gate_probability, source)
         return self._update("pose", t_ns, pose, cov, fuse, POSE_ROWS, gate_probability, source)
 
     # ---------------------------------------------------------------- internals
@@ -552,7 +561,8 @@ class Ekf:
             self.t_ns = t1
             if out_dt > 0.0:  # what output(out_t) computes, the same floats
                 self._ahead = (out_t, x, (est[0:3], est[3:6], est[6:15].reshape(3, 3)))
-            return _OG_RESULT[code](d2o, m.gate)
+            status, parts = _OG_RESULT[code]
+            return UpdateResult(status, d2o, m.gate, 0, parts)
         if m.t_ns > t:  # predict to its stamp
             self.x, self.P = self._propagate(self.x, self.P, m.t_ns - t)
             self.t_ns = int(m.t_ns)
@@ -560,6 +570,19 @@ class Ekf:
         if m.kind == "odom_gyro":
             return self._apply_odom_gyro(m, x, P)
         rows = list(m.rows)
+        if m.kind == "pose" and len(rows) == 3:  # a lidar fix of the whole pose: compiled
+            x0, x1, x2 = x[0:3].tolist()
+            z0, z1, z2 = m.z
+            code, d2, xn, Pn = kern.pose_fix(x, P, z0 - x0, z1 - x1,
+                                             math.remainder(z2 - x2, 2.0 * math.pi), m.R,
+                                             m.gate)
+            if code == 2:
+                return UpdateResult("invalid")
+            if code == 1:
+                return self._pose_gated(m, d2)
+            self._gated_run = 0
+            self.x, self.P = xn, Pn
+            return UpdateResult("accepted", d2, m.gate)
         if m.kind == "gyro":  # h = omega + b_g: H = e5 + e6
             H = np.zeros((1, NX))
             H[0, 5] = H[0, 6] = 1.0
@@ -580,12 +603,7 @@ class Ekf:
         if not ok:
             return UpdateResult("invalid")
         if m.kind == "pose" and d2 > m.gate:
-            self._gated_run += 1
-            if self.cfg.reset_after_gated and self._gated_run > self.cfg.reset_after_gated:
-                self._reset_pose(m)
-                self._gated_run = 0
-                return UpdateResult("reset", d2, m.gate)
-            return UpdateResult("gated", d2, m.gate)
+            return self._pose_gated(m, d2)
         if d2 > m.gate:
             return UpdateResult("gated", d2, m.gate)
         if m.kind == "pose":
@@ -596,6 +614,16 @@ class Ekf:
         # Joseph 1968)
         self.x, self.P = kern.correct(x, P, H, R, nu, PHt, Si)  # new arrays: snapshots
         return UpdateResult("accepted", d2, m.gate)
+
+    def _pose_gated(self, m: _Meas, d2: float) -> UpdateResult:
+        """A gated pose fix: counted in the run of gated fixes, after ``reset_after_gated``
+        of which the pose is reset to the fix."""
+        self._gated_run += 1
+        if self.cfg.reset_after_gated and self._gated_run > self.cfg.reset_after_gated:
+            self._reset_pose(m)
+            self._gated_run = 0
+            return UpdateResult("reset", d2, m.gate)
+        return UpdateResult("gated", d2, m.gate)
 
     @staticmethod
     def _odom_h(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -495,7 +495,7 @@ class EkfEstimator:
         isf = math.isfinite
         if counts is not None:
             try:
-                c = [float(v) for v in counts]
+                c = list(map(float, counts))
             except (TypeError, ValueError):
                 return self._bad(src, "type")
             if len(c) != 4:
@@ -518,7 +518,7 @@ class EkfEstimator:
             stamp = t_ns - (t_ns - prev[0]) // 2 if cfg.stamp == "midpoint" else t_ns
         elif omega is not None:
             try:
-                speed = [float(v) for v in omega]
+                speed = list(map(float, omega))
             except (TypeError, ValueError):
                 return self._bad(src, "type")
             if len(speed) != 4:
@@ -687,10 +687,10 @@ class EkfEstimator:
             return self._bad(src, "non_finite")
         if accel is not None:
             try:
-                a = [float(v) for v in accel]
+                a = tuple(map(float, accel))  # (map: no comprehension frame per sample)
             except (TypeError, ValueError):
                 return self._bad(src, "type")
-            if len(a) != 2 or not all(map(math.isfinite, a)):
+            if len(a) != 2 or not (math.isfinite(a[0]) and math.isfinite(a[1])):
                 return self._bad(src, "accel")
         if self._imu_last_t is not None and t_ns <= self._imu_last_t:
             self.counters[f"{src}.out_of_order"] += 1

@@ -40,7 +40,6 @@ import numpy as np
 
 from ..plant.sensors import RoomMap, SensorConfigError, _dataclass_from
 from . import _kernels as kern
-from .sym3 import adj3, inv_sym3
 
 __all__ = ["LocalizerConfig", "ScanFit", "LidarLocalizer", "ScanLike", "scan_to_body_points",
            "beam_time_positions", "REJECT_CODES"]
@@ -140,41 +139,6 @@ class ScanFit:
                 "reason": self.reason, "code": self.code}
 
 
-def _solve3l(H: Sequence[Sequence[float]], g: Sequence[float]
-             ) -> tuple[float, float, float] | None:
-    """``H^-1 g`` for a symmetric 3x3 ``H`` (adjugate, plain floats: a numpy solve costs
-    several microseconds of overhead); None if singular."""
-    (a, b, c), (_, e, f), (_, _, i) = H
-    g0, g1, g2 = g
-    adj = adj3(a, b, c, e, f, i)
-    if adj is None:
-        return None
-    det, A, B, C, E, F, I = adj  # noqa: E741
-    r = 1.0 / det
-    return ((A * g0 + B * g1 + C * g2) * r, (B * g0 + E * g1 + F * g2) * r,
-            (C * g0 + F * g1 + I * g2) * r)
-
-
-def _min_eig3(H: Sequence[Sequence[float]]) -> float:
-    """Smallest eigenvalue of a symmetric 3x3 (closed form: O. K. Smith, "Eigenvalues of a
-    symmetric 3 x 3 matrix", CACM 4(4), 1961): with ``q = tr(H)/3``,
-    ``p = sqrt(tr((H - qI)^2) / 6)`` and ``phi = acos(det((H - qI)/p) / 2) / 3``, the
-    eigenvalues are ``q + 2 p cos(phi + 2 pi k / 3)``; the smallest is k = 1. (Plain
-    floats, nested sequences: the 3x3 comes from the moments, also in floats.)"""
-    (a, b, c), (_, e, f), (_, _, i) = H
-    p1 = b * b + c * c + f * f
-    q = (a + e + i) / 3.0
-    if p1 == 0.0:  # diagonal
-        return min(a, e, i)
-    a0, e0, i0 = a - q, e - q, i - q
-    p2 = a0 * a0 + e0 * e0 + i0 * i0 + 2.0 * p1
-    p = math.sqrt(p2 / 6.0)
-    det = (a0 * (e0 * i0 - f * f) - b * (b * i0 - f * c) + c * (b * f - e0 * c)) / (p * p * p)
-    r = min(1.0, max(-1.0, det / 2.0))
-    phi = math.acos(r) / 3.0
-    return q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
-
-
 def _beam_trig(n: int, angle_min: float, angle_increment: float, mount_yaw: float
                ) -> tuple[np.ndarray, np.ndarray]:
     """``cos`` and ``sin`` of every beam's bearing in the body frame,
@@ -212,7 +176,17 @@ def scan_to_body_points(scan: ScanLike, trig: dict[tuple, tuple[np.ndarray, np.n
     ``v = Rot(-theta) V``), so the beam's point in the stamp's body frame is
     ``v dt_i + Rot(omega dt_i) b_i``. None (or period 0): as taken."""
     r = np.asarray(scan.ranges, dtype=float).reshape(-1)
-    n = r.shape[0]
+    bx, by, n_invalid = _points(r, _cached_trig(trig, r.shape[0], scan), scan, sweep)
+    pts = np.empty((bx.shape[0], 2))
+    pts[:, 0] = bx
+    pts[:, 1] = by
+    return pts, n_invalid
+
+
+def _cached_trig(trig: dict[tuple, tuple[np.ndarray, np.ndarray]] | None, n: int,
+                 scan: ScanLike) -> tuple[np.ndarray, np.ndarray]:
+    """The beams' cos/sin of ``scan``'s geometry (:func:`_beam_trig`), from the cache
+    ``trig`` (None: computed)."""
     key = (n, float(scan.angle_min), float(scan.angle_increment), float(scan.mount_yaw))
     cs = None if trig is None else trig.get(key)
     if cs is None:
@@ -221,23 +195,22 @@ def scan_to_body_points(scan: ScanLike, trig: dict[tuple, tuple[np.ndarray, np.n
             if len(trig) > 8:
                 trig.clear()
             trig[key] = cs
-    # comparisons with NaN give False without a warning (numpy >= 1.x), no errstate needed
-    ok = np.isfinite(r) & (r >= max(scan.range_min, 1e-9)) & (r <= scan.range_max)
-    r = r[ok]
-    mx, my = float(scan.mount_xy[0]), float(scan.mount_xy[1])
-    pts = np.empty((r.shape[0], 2))
-    pts[:, 0] = mx + r * cs[0][ok]
-    pts[:, 1] = my + r * cs[1][ok]
+    return cs
+
+
+def _points(r: np.ndarray, cs: tuple[np.ndarray, np.ndarray], scan: ScanLike,
+            sweep: Sequence[float] | None) -> tuple[np.ndarray, np.ndarray, int]:
+    """:func:`scan_to_body_points`'s points as two arrays (x, y), compiled
+    (:func:`mwomr_hil.estimation._kernels.scan_points`)."""
+    vx = vy = w = period = 0.0
+    cw = False
     if sweep is not None and sweep[3] > 0.0:
         vx, vy, w, period = (float(v) for v in sweep[:4])
-        cw = len(sweep) > 4 and sweep[4] < 0
-        dt = (beam_time_positions(n, np.flatnonzero(ok), cw) - (n - 1)) * (period / n)
-        a = w * dt
-        ca, sa = np.cos(a), np.sin(a)
-        bx, by = pts[:, 0].copy(), pts[:, 1]
-        pts[:, 0] = ca * bx - sa * by + vx * dt
-        pts[:, 1] = sa * bx + ca * by + vy * dt
-    return pts, n - int(np.count_nonzero(ok))
+        cw = bool(len(sweep) > 4 and sweep[4] < 0)
+    return kern.scan_points(np.ascontiguousarray(r, dtype=float), cs[0], cs[1],
+                            max(float(scan.range_min), 1e-9), float(scan.range_max),
+                            float(scan.mount_xy[0]), float(scan.mount_xy[1]), vx, vy, w,
+                            period, cw)
 
 
 class LidarLocalizer:
@@ -268,15 +241,22 @@ class LidarLocalizer:
             sweep: Sequence[float] | None = None) -> ScanFit:
         """Fit ``scan`` starting from ``prior`` = [x, y, theta] [m, m, rad]; ``sweep``: the
         de-skew of a rotating scan (:func:`scan_to_body_points`)."""
-        pts, n_invalid = scan_to_body_points(scan, self._trig, sweep)
-        return self.fit_points(pts, prior, n_invalid)
+        r = np.asarray(scan.ranges, dtype=float).reshape(-1)
+        bx, by, n_invalid = _points(r, _cached_trig(self._trig, r.shape[0], scan), scan, sweep)
+        return self._fit(bx, by, prior, n_invalid)
 
     def fit_points(self, pts: np.ndarray, prior: Sequence[float], n_invalid: int = 0) -> ScanFit:
         """Fit body-frame points (N, 2) [m] starting from ``prior``."""
+        pts = np.asarray(pts, dtype=float).reshape(-1, 2)
+        return self._fit(pts[:, 0].copy(), pts[:, 1].copy(), prior, n_invalid)
+
+    def _fit(self, bx: np.ndarray, by: np.ndarray, prior: Sequence[float],
+             n_invalid: int) -> ScanFit:
+        """Fit the body-frame points (bx, by) [m] (contiguous) starting from ``prior``."""
         c = self.cfg
         self.n_fits += 1
         prior = np.asarray(prior, dtype=float).reshape(3)
-        n = int(pts.shape[0])
+        n = int(bx.shape[0])
 
         def reject(code: str, reason: str, **kw: Any) -> ScanFit:
             self.n_rejected += 1
@@ -293,102 +273,32 @@ class LidarLocalizer:
             return reject("non_finite_prior", "non-finite prior")
         if n < c.min_points:
             return reject("too_few_points", f"too few valid beams ({n} < {c.min_points})")
-        bx, by = pts[:, 0].copy(), pts[:, 1].copy()  # contiguous: every product is on them
-        gate = float(c.gate_max)
-        huber = float(c.huber)  # float arguments: the kernels' compiled signatures
-        converged = False
-        it = 0
-        n_assoc = 0
-        # Association is redone only when the pose has moved by more than reassoc_xy /
-        # reassoc_theta since the last one (Gauss-Newton on fixed lines converges in one or
-        # two steps; the nearest-segment search is the expensive part). With the lines and
-        # the Huber weights w fixed at an association, every Gauss-Newton step is exact in
-        # closed form from 15 weighted moments of the points, computed once (one 5 x 5
-        # product): with alpha_i = n_i . b_i, gamma_i = n_i x b_i = n_y b_x - n_x b_y and
+        # The Gauss-Newton loop and the figures at the solution, compiled
+        # (mwomr_hil.estimation._kernels.fit_scan). Association is redone only when the pose
+        # has moved by more than reassoc_xy / reassoc_theta since the last one (Gauss-Newton
+        # on fixed lines converges in one or two steps; the nearest-segment search is the
+        # expensive part). With the lines and the Huber weights w fixed at an association,
+        # every Gauss-Newton step is exact in closed form from 15 weighted moments of the
+        # points: with alpha_i = n_i . b_i, gamma_i = n_i x b_i = n_y b_x - n_x b_y and
         # k_i = n_i . a_j, the residual is r_i = n_x x + n_y y + cos(th) alpha_i +
         # sin(th) gamma_i - k_i, and its theta derivative -sin(th) alpha_i + cos(th) gamma_i.
-        ax = ay = math.inf  # pose of the last association
-        ath = math.inf
-        mo: list[list[float]] = []
-        wx = wy = wth = math.inf  # pose of the last Huber weights (IRLS: refreshed at the
-        # converged pose until they no longer move it)
-        for it in range(1, c.max_iterations + 1):
-            if math.hypot(x - ax, y - ay) > c.reassoc_xy or abs(th - ath) > c.reassoc_theta:
-                # associate each point with its nearest segment, the inliers (distance <
-                # gate), the median absolute inlier residual, and the Huber-weighted moments
-                # sum_i w_i M_i M_i^T (compiled: mwomr_hil.estimation._kernels)
-                m, mad, mo_a, M, inl = kern.associate_moments(x, y, th, bx, by, self._seg,
-                                                               self._nrm, gate, huber)
-                n_assoc += 1
-                if m < c.min_points:
-                    return reject("too_few_points",
-                                  f"too few associated points ({m} < {c.min_points})", it=it)
-                # next gate: a few robust sigmas of the inlier residuals
-                gate = min(c.gate_max, max(c.gate_min, c.gate_sigmas * 1.4826 * mad))
-                mo = mo_a.tolist()
-                ax, ay, ath = wx, wy, wth = x, y, th
-            elif x != wx or y != wy or th != wth:  # refresh the weights at the new pose
-                mo = kern.refresh_moments(x, y, th, M, inl, huber).tolist()
-                wx, wy, wth = x, y, th
-            (Sxx, Sxy, Sxa, Sxg, Sxk), (_, Syy, Sya, Syg, Syk), (_, _, Saa, Sag, Sak), \
-                (_, _, _, Sgg, Sgk), _ = mo
-            ct, st = math.cos(th), math.sin(th)
-            H02 = -st * Sxa + ct * Sxg  # sum w n_x J_theta
-            H12 = -st * Sya + ct * Syg
-            H22 = st * st * Saa - 2.0 * st * ct * Sag + ct * ct * Sgg
-            g0 = x * Sxx + y * Sxy + ct * Sxa + st * Sxg - Sxk  # sum w n_x r
-            g1 = x * Sxy + y * Syy + ct * Sya + st * Syg - Syk
-            g2 = (x * H02 + y * H12 + (ct * ct - st * st) * Sag + st * ct * (Sgg - Saa)
-                  + st * Sak - ct * Sgk)
-            sol = _solve3l(((Sxx, Sxy, H02), (Sxy, Syy, H12), (H02, H12, H22)), (g0, g1, g2))
-            if sol is None:
-                return reject("degenerate", "singular normal equations (degenerate geometry)",
-                              it=it)
-            d0, d1, d2 = -sol[0], -sol[1], -sol[2]  # delta = -H^-1 g
-            x += d0
-            y += d1
-            th += d2
-            if math.hypot(d0, d1) < c.tol_xy and abs(d2) < c.tol_theta:
-                # converged with these weights; done if they were taken (nearly) here
-                if math.hypot(x - wx, y - wy) < 10.0 * c.tol_xy and \
-                        abs(th - wth) < 10.0 * c.tol_theta:
-                    converged = True
-                    break
-        # final residuals and inliers at the solution: re-associate with the final gate (a
-        # point near a corner may now be nearer the other wall: its residual to the old line
-        # would inflate the RMS). The normal matrices again come from moments: J = T M with
-        # T = [e_x; e_y; (0, 0, -sin th, cos th, 0)], so sum w J J^T = T (sum w M M^T) T^T,
-        # and r = (x, y, cos th, sin th, -1) . M.
-        ct, st = math.cos(th), math.sin(th)
-        m, mi_a, mw_a = kern.final_moments(x, y, th, bx, by, self._seg, self._nrm, gate,
-                                           huber)
-        n_assoc += 1
+        # At the solution the points are re-associated with the final gate (a point near a
+        # corner may now be nearer the other wall).
+        out, x, y, th, it, converged, m, rms, info, cov, cov_ok = kern.fit_scan(
+            bx, by, self._seg, self._nrm, x, y, th, int(c.max_iterations), float(c.tol_xy),
+            float(c.tol_theta), float(c.gate_max), float(c.gate_min), float(c.gate_sigmas),
+            float(c.huber), float(c.reassoc_xy), float(c.reassoc_theta), int(c.min_points),
+            float(c.sigma_floor), float(c.cov_scale))
+        if out == kern.FIT_TOO_FEW:
+            return reject("too_few_points",
+                          f"too few associated points ({m} < {c.min_points})", it=it)
+        if out == kern.FIT_SINGULAR:
+            return reject("degenerate", "singular normal equations (degenerate geometry)",
+                          it=it)
         pose = np.array([x, y, th])
-        if m < 3:
+        if out == kern.FIT_NO_INLIERS:
             return reject("no_inliers", "no inliers at the solution", pose=pose, it=it)
-        mi = mi_a.tolist()  # sum over the inliers of M M^T
-        mw = mw_a.tolist()  # ... Huber-weighted
-        v = (x, y, ct, st, -1.0)
-        rr = sum([v[i] * mi[i][j] * v[j] for i in range(5) for j in range(5)])  # sum r_i^2
-        rms = float(math.sqrt(max(rr, 0.0) / m))
         frac = m / n
-
-        def normal(mo: list[list[float]]) -> tuple[tuple[float, float, float], ...]:
-            h02 = -st * mo[0][2] + ct * mo[0][3]
-            h12 = -st * mo[1][2] + ct * mo[1][3]
-            h22 = st * st * mo[2][2] - 2.0 * st * ct * mo[2][3] + ct * ct * mo[3][3]
-            return ((mo[0][0], mo[0][1], h02), (mo[0][1], mo[1][1], h12), (h02, h12, h22))
-
-        info = _min_eig3([[v / m for v in row] for row in normal(mi)])  # of J^T J / m
-        if not math.isfinite(info):  # pragma: no cover
-            info = 0.0
-        (a, b, cc), (_, e, f), (_, _, i) = normal(mw)
-        s = max(rms, c.sigma_floor)
-        Hi = inv_sym3(a, b, cc, e, f, i)
-        sc = c.cov_scale * s * s
-        covl = None if Hi is None else [[sc * v for v in row] for row in Hi]
-        cov_ok = covl is not None and all(isf(v) for row in covl for v in row)
-        cov = np.full((3, 3), np.nan) if covl is None else np.array(covl)
         kw = dict(pose=pose, cov=cov, rms=rms, frac=frac, n_in=m, it=it, info=info)
         if not converged:
             return reject("not_converged", f"not converged in {c.max_iterations} iterations",
