@@ -201,7 +201,14 @@ def test_the_estimate_computed_ahead_equals_output() -> None:
             e._submit("odom_gyro", t - 5_000_000, z, R, (0, 1, 2), 1.0, "odom", 1.0, "gyro",
                       out_t=t if ahead else None)
             assert (e._ahead is not None and e._ahead[0] == t) == ahead
-            outs.append(np.concatenate([np.ravel(a) for a in e.output(t)]))
+            first = e.output(t)
+            outs.append(np.concatenate([np.ravel(a) for a in first]))
+            first[0][0] += 100.0  # the caller owns what it got: the filter is unchanged
+            again = e.output(t)
+            assert again[0] is not first[0]
+            np.testing.assert_array_equal(np.concatenate([np.ravel(a) for a in again])[1:],
+                                          outs[-1][1:])
+            assert again[0][0] == outs[-1][0]
         e.update_gyro(60_000_000, 0.05, 1e-6)  # a new state: the cached estimate is stale
         outs.append(np.concatenate([np.ravel(a) for a in e.output(50_000_000)]))
         return outs
@@ -333,3 +340,26 @@ def test_no_kernel_compiles_after_warm_up() -> None:
     assert e.update_pose(10_000_000, (0.0, 0.0, 0.0), (1e-4, 1e-4, 1e-4)).replayed == 2
     after = {n: len(d.signatures) for n, d in dispatchers.items()}
     assert after == before
+
+
+def test_kernels_are_imported_only_by_what_builds_an_ekf() -> None:
+    """numba (0.4 s to import) is loaded by a process that builds an EKF or a lidar
+    localiser, not by one that only imports the estimators (the twin and controller
+    nodes import the registry); and an experiment without the EKF does not warm them."""
+    import subprocess
+    import sys
+    code = ("import sys\n"
+            "import mwomr_hil.nodes.placeholder, mwomr_hil.nodes.estimator\n"
+            "import mwomr_hil.experiment.manager, mwomr_hil.experiment.runner\n"
+            "from types import SimpleNamespace as N\n"
+            "from mwomr_hil.estimation.pluggable import warm_kernels_for\n"
+            "a = 'numba' in sys.modules\n"
+            "w1 = warm_kernels_for([N(estimator={'type': 'odometry'})])\n"
+            "b = 'numba' in sys.modules\n"
+            "w2 = warm_kernels_for([N(estimator={'type': 'odometry'}), N(estimator=None)])\n"
+            "print(a, w1, b, w2, 'numba' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    # estimator: None is the default type, the EKF: warm_kernels_for warms for it
+    assert out.stdout.split() == ["False", "False", "False", "True", "True"]

@@ -22,6 +22,8 @@ kernel, so that the first trial step does not pay for it.
 from __future__ import annotations
 
 import math
+import warnings
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -36,10 +38,27 @@ __all__ = ["predict", "pose_output", "innovate", "correct", "odom_gyro", "step_o
 #: distances)
 OG_BOTH, OG_ODOM, OG_GYRO, OG_GATED, OG_INVALID = 0, 1, 2, 3, 4
 
-_opts = dict(cache=True, nogil=True, error_model="numpy")
+_OPTS = dict(nogil=True, error_model="numpy")
+_uncached: list[str] = []  # kernels numba found no writable cache directory for
 
 
-@njit(**_opts)
+def _jit(fn: Any) -> Any:
+    """``numba.njit`` with the compiled code cached on disk (next to this file, else numba's
+    user cache); where neither is writable numba refuses ``cache=True`` when the function is
+    decorated, so the kernel is compiled in each process instead (a warning, once, says how
+    to give it a cache: ``NUMBA_CACHE_DIR``)."""
+    try:
+        return njit(cache=True, **_OPTS)(fn)
+    except RuntimeError as exc:  # "cannot cache function ...: no locator available"
+        if not _uncached:
+            warnings.warn(f"numba cannot cache the estimator's compiled kernels ({exc}); each "
+                          "process compiles them again (about 8 s). Set NUMBA_CACHE_DIR to a "
+                          "writable directory.", RuntimeWarning, stacklevel=2)
+        _uncached.append(fn.__name__)
+        return njit(cache=False, **_OPTS)(fn)
+
+
+@_jit
 def predict(x, P, dt, qa, qw, qb):  # pragma: no cover (compiled; tested through its results)
     """``x' = F x``, ``P' = F P F^T + Q`` with ``F = [[I3, dt I3, 0], [0, I3, 0], [0, 0, 1]]``
     and the white-acceleration Q of the module docstring of :mod:`..ekf` (densities qa for
@@ -72,7 +91,7 @@ def predict(x, P, dt, qa, qw, qb):  # pragma: no cover (compiled; tested through
     return xn, Pn
 
 
-@njit(**_opts)
+@_jit
 def pose_output(x, P, dt, qa, qw):  # pragma: no cover
     """The pose, global velocity and pose covariance of :func:`predict` over ``dt``, without
     the rest of the prediction: ``(x[0:3] + dt x[3:6], x[3:6], (F P F^T + Q)[0:3, 0:3])``."""
@@ -94,7 +113,7 @@ def pose_output(x, P, dt, qa, qw):  # pragma: no cover
     return pose, vel, C
 
 
-@njit(**_opts)
+@_jit
 def _inv_spd(S):  # pragma: no cover
     """Inverse of a small symmetric positive definite matrix by Cholesky; (inverse, True),
     or (garbage, False) if it is not positive definite or not finite."""
@@ -132,7 +151,7 @@ def _inv_spd(S):  # pragma: no cover
     return Si, True
 
 
-@njit(**_opts)
+@_jit
 def innovate(P, H, R, nu):  # pragma: no cover
     """``P H^T``, ``S^-1`` of ``S = H P H^T + R`` and ``d^2 = nu^T S^-1 nu``; ``ok`` False
     if S is not positive definite or d^2 not finite."""
@@ -165,7 +184,7 @@ def innovate(P, H, R, nu):  # pragma: no cover
     return PHt, Si, d2, ok
 
 
-@njit(**_opts)
+@_jit
 def _mm(A, B, transpose_b):  # pragma: no cover
     """``A B`` (or ``A B^T``) of small matrices, by loops."""
     n, k = A.shape
@@ -180,7 +199,7 @@ def _mm(A, B, transpose_b):  # pragma: no cover
     return C
 
 
-@njit(**_opts)
+@_jit
 def correct(x, P, H, R, nu, PHt, Si):  # pragma: no cover
     """The Kalman correction with the gain ``K = P H^T S^-1``: ``x + K nu`` and the Joseph
     form ``(I - K H) P (I - K H)^T + K R K^T``, symmetric and positive semi-definite by
@@ -203,7 +222,7 @@ def correct(x, P, H, R, nu, PHt, Si):  # pragma: no cover
     return xn, Pn
 
 
-@njit(**_opts)
+@_jit
 def odom_gyro(x, P, z, R, gate, gate2):  # pragma: no cover
     """One update of a full odometry measurement ``z[0:3] = [xdot_b, ydot_b, thetadot]``
     (``h = [Theta(theta)^T [vx, vy], omega]``, Eqs. 1-3) and a gyro rate ``z[3]``
@@ -261,7 +280,7 @@ def odom_gyro(x, P, z, R, gate, gate2):  # pragma: no cover
     return OG_GATED, d2, x, P
 
 
-@njit(**_opts)
+@_jit
 def step_odom_gyro(x, P, dt, qa, qw, qb, z0, z1, z2, zg, r00, r01, r02, r11, r12, r22, rg,
                    gate, gate2, out_dt):  # pragma: no cover
     """Every control step's update in one call: :func:`predict` over ``dt`` (none if
@@ -321,7 +340,7 @@ def step_odom_gyro(x, P, dt, qa, qw, qb, z0, z1, z2, zg, r00, r01, r02, r11, r12
     for a in range(4):
         for bb in range(a):
             S[a, bb] = S[bb, a]
-    # the odometry block's gate: S_oo^-1 by Cholesky (the first three rows of S's factor)
+    # S^-1 for the update, and the odometry block's gate on S_oo^-1 (factorised on its own)
     Si, ok = _inv_spd(S)
     So, ok_o3 = _inv_spd(S[0:3, 0:3])
     if not ok_o3 or not S[3, 3] > 0.0:
@@ -409,7 +428,7 @@ def step_odom_gyro(x, P, dt, qa, qw, qb, z0, z1, z2, zg, r00, r01, r02, r11, r12
     return code, d2, xn, Pn, est
 
 
-@njit(**_opts)
+@_jit
 def pose_fix(x, P, nu0, nu1, nu2, R, gate):  # pragma: no cover
     """A lidar fix of all three pose components (``H = [I3, 0]``): innovation ``nu`` (the
     heading's wrapped by the caller), gated on ``d^2 = nu^T S^-1 nu`` against ``gate``,
@@ -430,7 +449,7 @@ def pose_fix(x, P, nu0, nu1, nu2, R, gate):  # pragma: no cover
 
 # ------------------------------------------------------------------ scan fit (lidar_loc)
 
-@njit(**_opts)
+@_jit
 def scan_points(r, cb, sb, rmin, rmax, mx, my, vx, vy, w, period, cw):  # pragma: no cover
     """The valid beams of a scan as body-frame points ``(bx, by)`` and the number of invalid
     beams (lidar_loc.scan_to_body_points, which documents the de-skew): a beam is valid if
@@ -465,7 +484,7 @@ def scan_points(r, cb, sb, rmin, rmax, mx, my, vx, vy, w, period, cw):  # pragma
     return bx, by, n - cnt
 
 
-@njit(**_opts)
+@_jit
 def _nearest(px, py, seg):  # pragma: no cover
     """The nearest segment of world point (px, py) and its squared point-to-segment
     distance; ``seg`` (S, 5) rows ``[a_x, a_y, e_x, e_y, 1/|e|^2]`` (start, direction)."""
@@ -486,7 +505,7 @@ def _nearest(px, py, seg):  # pragma: no cover
     return best, bd
 
 
-@njit(**_opts)
+@_jit
 def _moments(M, w):  # pragma: no cover
     """``sum_i w_i M_i M_i^T`` (5 x 5) of the columns of M (5, N)."""
     mo = np.zeros((5, 5))
@@ -505,7 +524,7 @@ def _moments(M, w):  # pragma: no cover
     return mo
 
 
-@njit(**_opts)
+@_jit
 def _huber(ar, inl, h):  # pragma: no cover
     """Huber weights of the absolute residuals ``ar``, zero outside ``inl``:
     ``min(h / max(|r|, 1e-12), 1)``."""
@@ -517,7 +536,7 @@ def _huber(ar, inl, h):  # pragma: no cover
     return w
 
 
-@njit(**_opts)
+@_jit
 def _associate(x, y, th, bx, by, seg, nrm):  # pragma: no cover
     """Points (bx, by) in the body frame placed at pose (x, y, th), each associated with its
     nearest segment: ``M`` (5, N), the columns ``(n_x, n_y, n . b, n x b, n . a)`` of the
@@ -543,7 +562,7 @@ def _associate(x, y, th, bx, by, seg, nrm):  # pragma: no cover
     return M, r, dist
 
 
-@njit(**_opts)
+@_jit
 def associate_moments(x, y, th, bx, by, seg, nrm, gate, h):  # pragma: no cover
     """One association of the Gauss-Newton loop (lidar_loc.LidarLocalizer.fit_points):
     ``(m, mad, mo, M, inl)``: the number of inliers (distance < ``gate``), the median
@@ -571,7 +590,7 @@ def associate_moments(x, y, th, bx, by, seg, nrm, gate, h):  # pragma: no cover
     return m, mad, _moments(M, w), M, inl
 
 
-@njit(**_opts)
+@_jit
 def refresh_moments(x, y, th, M, inl, h):  # pragma: no cover
     """The Huber-weighted moments at a new pose with the association kept (IRLS)."""
     n = M.shape[1]
@@ -582,7 +601,7 @@ def refresh_moments(x, y, th, M, inl, h):  # pragma: no cover
     return _moments(M, _huber(ar, inl, h))
 
 
-@njit(**_opts)
+@_jit
 def final_moments(x, y, th, bx, by, seg, nrm, gate, h):  # pragma: no cover
     """The association at the solution: ``(m, mi, mw)``, the number of inliers, their
     moments ``sum M M^T`` and the Huber-weighted ones."""
@@ -597,7 +616,7 @@ def final_moments(x, y, th, bx, by, seg, nrm, gate, h):  # pragma: no cover
     return m, _moments(M, ones), _moments(M, _huber(np.abs(r), inl, h))
 
 
-@njit(**_opts)
+@_jit
 def _solve3(H00, H01, H02, H11, H12, H22, g0, g1, g2):  # pragma: no cover
     """``H^-1 g`` of a symmetric 3x3 by its adjugate; ``ok`` False if singular."""
     A, B, C = H11 * H22 - H12 * H12, H02 * H12 - H01 * H22, H01 * H12 - H02 * H11
@@ -610,7 +629,7 @@ def _solve3(H00, H01, H02, H11, H12, H22, g0, g1, g2):  # pragma: no cover
             (C * g0 + F * g1 + I * g2) * r, True)
 
 
-@njit(**_opts)
+@_jit
 def _min_eig3(a, b, c, e, f, i):  # pragma: no cover
     """Smallest eigenvalue of the symmetric ``[[a, b, c], [b, e, f], [c, f, i]]`` (closed
     form: O. K. Smith, "Eigenvalues of a symmetric 3 x 3 matrix", CACM 4(4), 1961)."""
@@ -627,7 +646,7 @@ def _min_eig3(a, b, c, e, f, i):  # pragma: no cover
     return q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
 
 
-@njit(**_opts)
+@_jit
 def _normal(mo, ct, st):  # pragma: no cover
     """The Gauss-Newton normal matrix ``sum w J J^T`` (its upper triangle H00, H01, H02,
     H11, H12, H22) from the moments at heading (cos, sin): ``J = T M`` with
@@ -643,7 +662,7 @@ def _normal(mo, ct, st):  # pragma: no cover
 FIT_DONE, FIT_TOO_FEW, FIT_SINGULAR, FIT_NO_INLIERS = 0, 1, 2, 3
 
 
-@njit(**_opts)
+@_jit
 def fit_scan(bx, by, seg, nrm, x, y, th, max_iterations, tol_xy, tol_theta, gate_max,
              gate_min, gate_sigmas, huber, reassoc_xy, reassoc_theta, min_points,
              sigma_floor, cov_scale):  # pragma: no cover

@@ -55,10 +55,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from . import _kernels as kern
+from ._lazy import kernels
 
 __all__ = ["EkfConfig", "Ekf", "Estimate", "UpdateResult", "chi2_quantile", "STATE_NAMES",
            "ODOM_ROWS", "POSE_ROWS"]
+
+kern = kernels(globals())  # mwomr_hil.estimation._kernels, imported at first use
 
 STATE_NAMES = ("x", "y", "theta", "vx", "vy", "omega", "b_g")
 NX = 7
@@ -348,6 +350,7 @@ class Ekf:
         x, P, t = self.x, self.P, self.t_ns
         a = self._ahead
         if a is not None and a[0] == t_ns and a[1] is x:  # computed with the update
+            self._ahead = None  # handed out once: the caller owns these arrays
             return a[2]
         if t is None or t_ns <= t:
             e = self.estimate(t_ns)

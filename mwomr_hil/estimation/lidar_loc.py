@@ -39,10 +39,12 @@ from typing import Any, Mapping, Protocol, Sequence
 import numpy as np
 
 from ..plant.sensors import RoomMap, SensorConfigError, _dataclass_from
-from . import _kernels as kern
+from ._lazy import kernels
 
 __all__ = ["LocalizerConfig", "ScanFit", "LidarLocalizer", "ScanLike", "scan_to_body_points",
            "beam_time_positions", "REJECT_CODES"]
+
+kern = kernels(globals())  # mwomr_hil.estimation._kernels, imported at first use
 
 #: ``ScanFit.code`` of a rejected fit
 REJECT_CODES = ("non_finite_prior", "too_few_points", "degenerate", "no_inliers",

@@ -37,7 +37,7 @@ optional ``ticks``) -> wheel encoders, ``pose`` -> an external pose sensor (fuse
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -47,13 +47,27 @@ from ..plant.sensors import ImuConfig, LidarConfig
 from .estimator import EkfEstimator, EstimatorConfig
 from .steps import StepSamples
 
-__all__ = ["EkfPluginEstimate", "EkfPlugin", "DEFAULT_ESTIMATOR", "estimator_type"]
+__all__ = ["EkfPluginEstimate", "EkfPlugin", "DEFAULT_ESTIMATOR", "estimator_type",
+           "warm_kernels_for"]
 
 #: what ``feedback: estimate`` runs when the trial's ``estimator`` has no ``type``: the
 #: realistic pipeline (the twin's sensor models + this EKF), as on the paper's robot (lidar +
 #: wheel encoders + MPU6050). ``passthrough`` (ideal sensors, pose sensor's pose) stays
 #: available by name.
 DEFAULT_ESTIMATOR = "ekf"
+
+
+def warm_kernels_for(trials: Iterable[Any]) -> bool:
+    """Compile (or load from numba's cache) the EKF's kernels in this process if any of
+    ``trials`` (TrialSpecs) runs the EKF; True if so. Before starting processes that will
+    need them (node processes, a pool of in-process workers): on a fresh install the
+    compilation takes seconds, which each process would otherwise spend on its own (and a
+    node in its start-up, against ``timeouts.startup_s``)."""
+    if not any(estimator_type(getattr(t, "estimator", None)) == "ekf" for t in trials):
+        return False
+    from . import _kernels
+    _kernels.warm_up()
+    return True
 
 
 def estimator_type(config: Mapping[str, Any] | None) -> str:

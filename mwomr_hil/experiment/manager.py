@@ -52,6 +52,7 @@ from ..nodes.runtime import (Node, NodeError, ZenohOptions, loopback_mesh, now_n
                              recorder_rt_priority, scheduling, set_default_scheduling,
                              unix_socket_dir)
 from ..nodes.trials import actuator_limit, timeout, trial_digest, trial_json, trial_to_dict
+from ..estimation.pluggable import warm_kernels_for
 from .result import TrialResult
 from .spec import ExperimentSpec, TrialSpec
 
@@ -635,8 +636,8 @@ def run_experiment_distributed(exp: ExperimentSpec, out_dir: str | os.PathLike[s
         raise ManagerError("--compose with TLS: each process has one identity, and the access "
                            "control gives the estimator and the controller different keys; run "
                            "them as separate processes")
-    if mode == "managed":
-        _warm_kernels(trials)
+    if mode == "managed":  # the kernels into numba's cache before the nodes start
+        warm_kernels_for(trials)
     done = 0
     interrupted = False
     try:
@@ -649,18 +650,6 @@ def run_experiment_distributed(exp: ExperimentSpec, out_dir: str | os.PathLike[s
         if user.rt_priority:  # the report and its figures are no real-time work
             set_default_scheduling()
     return [r for r in results if r is not None], paths
-
-
-def _warm_kernels(trials: Sequence[TrialSpec]) -> None:
-    """Compile the EKF's kernels into numba's cache here, before the node processes start,
-    if a trial runs the EKF: on a fresh install the compilation takes seconds (8 s on a
-    2-core PC), which each node would otherwise spend in its own start-up, and a slow machine
-    could then miss ``timeouts.startup_s``; with the cache filled each node loads them in
-    about 0.3 s (mwomr_hil.estimation._kernels)."""
-    from ..estimation.pluggable import estimator_type
-    if any(estimator_type(t.estimator) == "ekf" for t in trials):
-        from ..estimation import _kernels
-        _kernels.warm_up()
 
 
 @contextlib.contextmanager

@@ -27,6 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from ..control.base import Controller
+from ..estimation.pluggable import warm_kernels_for
 from ..model.params import RobotParams
 from ..plant.disturbance import Disturbance
 from ..plant.twin import TrueParams, Twin
@@ -330,6 +331,7 @@ def run_experiment_inprocess(exp: ExperimentSpec, jobs: int | None = None, *,
     if jobs == 1 or len(trials) <= 1:
         return [_run_guarded(t, controller_factory) for t in trials]
     results: list[TrialResult] = []
+    warm_kernels_for(trials)  # once here, not in every worker (they inherit or load them)
     with ProcessPoolExecutor(max_workers=min(jobs, len(trials))) as pool:
         futures = [pool.submit(_run_guarded, t, controller_factory) for t in trials]
         for trial, fut in zip(trials, futures):

@@ -30,7 +30,7 @@ from typing import Any, ClassVar
 import numpy as np
 import zenoh
 
-from ..estimation.pluggable import estimator_type
+from ..estimation.pluggable import estimator_type, warm_kernels_for
 from ..experiment.spec import TrialSpec
 from ..msgs import keys
 from ..msgs.codec import time_to_ns
@@ -97,11 +97,10 @@ class EstimatorNode(TrialNode):
             for t in trials.values():
                 need |= inputs(t, every)
             self.SUBSCRIBES = {k: v for k, v in every.items() if k in need}
-        # the EKF's compiled kernels, before this node announces itself: a first start
-        # compiles them into numba's cache (seconds), later ones load them (~0.3 s); a
-        # trial's prepare must not wait for either
-        from ..estimation import _kernels
-        _kernels.warm_up()
+        # the EKF's compiled kernels, before this node announces itself, if a trial runs
+        # the EKF: a first start compiles them into numba's cache (seconds), later ones
+        # load them (~0.5 s with numba's import); a trial's prepare must not wait for either
+        warm_kernels_for(trials.values())
         super().__init__(session, trials, robot, **kw)
         self.algo: Estimator | None = None
         #: the last prepared trial's algorithm, kept after the trial for its health counters
