@@ -178,7 +178,10 @@ class EkfPlugin:
         return None
 
     def _estimate(self, t_ns: int) -> EkfPluginEstimate:
-        pose, vel, cov = self.est.output(t_ns)
+        e = self.est
+        # EkfEstimator.output flushes a measurement waiting for its partner first; with none
+        # waiting (every step's case: the pair was just fused) the filter's output directly
+        pose, vel, cov = e.ekf.output(t_ns) if e._pending is None else e.output(t_ns)
         self._step_t = t_ns
         return EkfPluginEstimate(t_ns, pose, vel, cov)
 
