@@ -536,13 +536,7 @@ class Ekf:
             stamps[src] = t_ns
         res = self._apply(m, out_t)
         self._record(m, res.status)
-        c = self.counters  # _count, written out: this is every control step's path
-        if source2:
-            p1, p2 = res.parts or (res.status, res.status)
-            c[_key(source, p1)] += 1
-            c[_key(source2, p2)] += 1
-        else:
-            c[_key(source, res.status)] += 1
+        self._count(res, srcs)
         return res
 
     def _count(self, res: UpdateResult, srcs: tuple[str, ...]) -> None:

@@ -575,7 +575,7 @@ class EkfEstimator:
             self._pending = None
             if p[0] != kind and p[1] == stamp:
                 odom, gyro = ((z, R), (p[2], p[3])) if kind == "odom" else ((p[2], p[3]), (z, R))
-                fused = self._odom_decision(stamp, odom, gyro) if self._suspects else odom
+                fused = self._odom_decision(stamp, odom, gyro)
                 if fused is None:
                     return self._submit_one(("gyro", stamp, gyro[0], gyro[1]))
                 return self._submit_odom_gyro(stamp, fused, gyro, out_t)

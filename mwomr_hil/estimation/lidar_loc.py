@@ -222,18 +222,15 @@ class LidarLocalizer:
         self.room = room
         self.cfg = config if config is not None else LocalizerConfig()
         seg = room.segments
-        self._a = seg[:, 0:2].copy()  # (S, 2) segment start [m]
-        e = seg[:, 2:4] - seg[:, 0:2]
-        self._len2 = np.einsum("ij,ij->i", e, e)  # (S,) squared length [m^2]
-        self._inv_len2 = 1.0 / self._len2
-        self._e = e
-        ln = np.sqrt(self._len2)
-        self._n = np.stack([-e[:, 1] / ln, e[:, 0] / ln], axis=1)  # (S, 2) unit normals
-        self._nc = np.einsum("ij,ij->i", self._n, self._a)  # (S,) n . a
+        a = seg[:, 0:2]  # (S, 2) segment start [m]
+        e = seg[:, 2:4] - seg[:, 0:2]  # (S, 2) direction
+        len2 = np.einsum("ij,ij->i", e, e)  # (S,) squared length [m^2]
+        ln = np.sqrt(len2)
+        n = np.stack([-e[:, 1] / ln, e[:, 0] / ln], axis=1)  # (S, 2) unit normals
         #: the compiled fit's map (_kernels.associate_moments): rows [a_x, a_y, e_x, e_y,
         #: 1/|e|^2] and [n_x, n_y, n . a]
-        self._seg = np.ascontiguousarray(np.column_stack([self._a, e, self._inv_len2]))
-        self._nrm = np.ascontiguousarray(np.column_stack([self._n, self._nc]))
+        self._seg = np.ascontiguousarray(np.column_stack([a, e, 1.0 / len2]))
+        self._nrm = np.ascontiguousarray(np.column_stack([n, np.einsum("ij,ij->i", n, a)]))
         kern.warm_up()
         self.n_fits = 0
         self.n_rejected = 0

@@ -178,10 +178,7 @@ class EkfPlugin:
         return None
 
     def _estimate(self, t_ns: int) -> EkfPluginEstimate:
-        e = self.est
-        # EkfEstimator.output flushes a measurement waiting for its partner first; with none
-        # waiting (every step's case: the pair was just fused) the filter's output directly
-        pose, vel, cov = e.ekf.output(t_ns) if e._pending is None else e.output(t_ns)
+        pose, vel, cov = self.est.output(t_ns)
         self._step_t = t_ns
         return EkfPluginEstimate(t_ns, pose, vel, cov)
 
